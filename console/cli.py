@@ -1,0 +1,437 @@
+"""The `topside` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
+from pathlib import Path
+
+from db.store import DB_ENV, DEFAULT_DB
+
+EPILOG = f"""
+The store: every command that reads or writes it takes --db PATH, else ${DB_ENV}, else
+./{DEFAULT_DB}. Commands that print figures take --json for scripts.
+Vessel axes throughout: x to port, y astern, z up; offsets in metres.
+"""
+
+
+class UserError(Exception):
+    """An error the user can fix; printed as one line, exit code 2."""
+
+
+def _emit(args: argparse.Namespace, data: object, text: str) -> None:
+    if getattr(args, "json", False):
+        print(json.dumps(data, indent=1, default=_json_default))
+    else:
+        print(text)
+
+
+def _json_default(o: object) -> object:
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o).__name__)
+
+
+@contextmanager
+def _progress(enabled: bool):
+    """A progress bar on a terminal (stderr); a no-op callback elsewhere."""
+    if not enabled or not sys.stderr.isatty():
+        yield lambda label, done, total: None
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    with Progress(
+        "[progress.description]{task.description}",
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        transient=True,
+    ) as bar:
+        tasks: dict[str, int] = {}
+
+        def update(label: str, done: int, total: int) -> None:
+            if label not in tasks:
+                tasks[label] = bar.add_task(label, total=total or None)
+            bar.update(tasks[label], completed=done)
+
+        yield update
+
+
+# ---- site -------------------------------------------------------------------------------------
+
+
+def cmd_site_check(args: argparse.Namespace) -> int:
+    from db.site import SiteError, parse_site
+
+    try:
+        site = parse_site(args.file)
+    except SiteError as exc:
+        _emit(args, {"ok": False, "problems": [vars(p) for p in exc.problems]}, str(exc))
+        return 1
+    summary = {
+        "ok": True,
+        "site": site.name,
+        "cones": [c.name for c in site.cones],
+        "pairs": [p.id for p in site.pairs],
+        "cameras": [c.id for c in site.cameras],
+    }
+    _emit(
+        args,
+        summary,
+        f"{args.file}: OK: site '{site.name}', {len(site.cones)} cones, "
+        f"{len(site.pairs)} marker pairs, {len(site.cameras)} cameras",
+    )
+    return 0
+
+
+def cmd_site_import(args: argparse.Namespace) -> int:
+    from db.site import SiteError, parse_site
+    from db.store import db_path, import_site, open_store
+
+    try:
+        site = parse_site(args.file)
+    except SiteError as exc:
+        print(str(exc), file=sys.stderr)
+        print("nothing imported: fix the problems above and run again", file=sys.stderr)
+        return 1
+    db = open_store(args.db)
+    site_id = import_site(db, site)
+    _emit(
+        args,
+        {"site_id": site_id, "db": str(db_path(args.db))},
+        f"imported site '{site.name}' as site {site_id} into {db_path(args.db)}",
+    )
+    return 0
+
+
+# ---- calibrate --------------------------------------------------------------------------------
+
+
+def _grid(text: str, what: str) -> tuple[int, int]:
+    try:
+        a, b = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what} must look like 9x6, got '{text}'") from None
+    return a, b
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from db.store import open_store, store_calibration
+    from worker.calibrate import calibrate_charuco, calibrate_chessboard
+
+    paths = [str(p) for p in args.images]
+    try:
+        if args.charuco:
+            report = calibrate_charuco(
+                paths,
+                squares=_grid(args.charuco, "--charuco"),
+                square_m=args.square_m,
+                marker_m=args.marker_m,
+                dictionary=args.dictionary,
+            )
+        else:
+            report = calibrate_chessboard(
+                paths,
+                inner_corners=_grid(args.chessboard, "--chessboard"),
+                square_m=args.square_m,
+                fix_aspect_ratio=args.fix_aspect_ratio,
+            )
+    except (ValueError, argparse.ArgumentTypeError) as exc:
+        raise UserError(str(exc)) from None
+    c = report.calibration
+    if args.out:
+        c.save(args.out)
+    store_calibration(open_store(args.db), args.camera, c)
+    data = {
+        "camera": args.camera,
+        "image_size_px": [c.width_px, c.height_px],
+        "K": c.K,
+        "dist": c.dist,
+        "rms_px": c.rms_px,
+        "per_view_px": report.per_view_px,
+        "used": report.used,
+        "missing_board": report.missing_board,
+        "unreadable": report.unreadable,
+        "coverage": report.coverage,
+        "warnings": report.warnings,
+    }
+    lines = [
+        f"camera {args.camera}: {len(report.used)} views, image {c.width_px}x{c.height_px} px",
+        f"fx={c.K[0, 0]:.4f} fy={c.K[1, 1]:.4f} cx={c.K[0, 2]:.4f} cy={c.K[1, 2]:.4f}",
+        "dist=[" + ", ".join(f"{v:.6f}" for v in c.dist) + "]",
+        f"RMS={c.rms_px:.4f} px   coverage={100 * report.coverage:.0f}% of the image",
+        "per view (px): " + ", ".join(f"{k} {v:.3f}" for k, v in report.per_view_px.items()),
+    ]
+    if report.missing_board:
+        lines.append("no board found in: " + ", ".join(report.missing_board))
+    if report.unreadable:
+        lines.append("unreadable: " + ", ".join(report.unreadable))
+    lines += [f"warning: {w}" for w in report.warnings]
+    lines.append(f"stored in {args.db or 'the store'}" + (f" and {args.out}" if args.out else ""))
+    _emit(args, data, "\n".join(lines))
+    return 0
+
+
+# ---- sim, replay, eval, demo ------------------------------------------------------------------
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from worker.sim.bundle import render_bundle
+    from worker.sim.scenarios import SCENARIOS
+
+    if args.name == "list":
+        rows = {name: spec.description for name, spec in SCENARIOS.items()}
+        _emit(args, rows, "\n".join(f"{n:<8} {d}" for n, d in rows.items()))
+        return 0
+    if args.name not in SCENARIOS:
+        raise UserError(f"unknown scenario '{args.name}': see `topside sim list`")
+    if not args.out:
+        raise UserError("give the bundle folder: topside sim NAME --out DIR")
+    with _progress(not args.json) as bar:
+        out = render_bundle(
+            args.name,
+            Path(args.out),
+            camera=args.camera,
+            fps=args.fps,
+            duration_s=args.duration,
+            seed=args.seed,
+            progress=lambda done, total: bar("render", done, total),
+        )
+    _emit(args, {"bundle": str(out)}, f"bundle written to {out}")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from console.replay import ReplayError, replay
+    from db.site import SiteError
+
+    t0 = time.perf_counter()
+    try:
+        with _progress(not args.json) as bar:
+            rows = replay(
+                Path(args.bundle),
+                Path(args.out),
+                method=args.method,
+                cameras=args.camera,
+                progress=bar,
+            )
+    except (ReplayError, SiteError, KeyError) as exc:
+        raise UserError(str(exc).strip("'\"")) from None
+    dt = time.perf_counter() - t0
+    _emit(
+        args,
+        {"rows": rows, "out": args.out, "seconds": dt},
+        f"{rows} pair measurements written to {args.out} in {dt:.1f} s",
+    )
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from console.evaluate import EvalError, evaluate, format_table
+
+    try:
+        ev = evaluate(Path(args.offsets), Path(args.truth))
+    except EvalError as exc:
+        raise UserError(str(exc)) from None
+    _emit(args, ev.to_json(), format_table(ev))
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Render a short scene, replay it, print its accuracy table."""
+    from console.evaluate import evaluate, format_table
+    from console.replay import replay
+    from worker.sim.bundle import render_bundle
+
+    work = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="topside-demo-"))
+    quiet = args.json
+    if not quiet:
+        print(f"demo: rendering scenario {args.scenario} ({args.camera} cameras) into {work}")
+    with _progress(not quiet) as bar:
+        bundle = render_bundle(
+            args.scenario,
+            work / "bundle",
+            camera=args.camera,
+            duration_s=args.duration,
+            progress=lambda d, t: bar("render", d, t),
+        )
+        if not quiet:
+            print("demo: replaying every camera through the measurement path")
+        offsets = work / "offsets.csv"
+        replay(bundle, offsets, progress=bar)
+    ev = evaluate(offsets, bundle / "truth.csv")
+    _emit(args, ev.to_json(), format_table(ev))
+    return 0
+
+
+def cmd_marker_size(args: argparse.Namespace) -> int:
+    from worker.geometry import marker_size_px
+
+    px = marker_size_px(
+        args.marker_m, args.focal_mm, args.distance_m, args.sensor_mm, args.sensor_px
+    )
+    _emit(args, {"marker_px": px}, f"{px:.0f} px (thesis eq. 4.1)")
+    return 0
+
+
+# ---- parser -----------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="topside",
+        description="Marker-pair tracking of stabbing cones for unmanned topside installation.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--db", metavar="PATH", help=f"the SQLite store (default ${DB_ENV} or ./{DEFAULT_DB})"
+    )
+    common.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    def add(name: str, func: Callable, help_: str, description: str) -> argparse.ArgumentParser:
+        sp = sub.add_parser(name, parents=[common], help=help_, description=description)
+        sp.set_defaults(func=func)
+        return sp
+
+    site = sub.add_parser(
+        "site", help="check or import a site file", description="Site files (docs/site.md)."
+    )
+    site_sub = site.add_subparsers(dest="site_command", metavar="ACTION", required=True)
+    for name, func, text in (
+        ("check", cmd_site_check, "validate a site file and list every problem with its line"),
+        ("import", cmd_site_import, "validate a site file and store it (with its calibrations)"),
+    ):
+        sp = site_sub.add_parser(name, parents=[common], help=text, description=text + ".")
+        sp.add_argument("file", type=Path, help="the site TOML file")
+        sp.set_defaults(func=func)
+
+    cal = add(
+        "calibrate",
+        cmd_calibrate,
+        "calibrate a camera from chessboard or ChArUco images",
+        "Calibrate a camera from 10 or more images of a chessboard (default) or a ChArUco board. "
+        "Prints K, distortion, RMS and per-image error, names images with no board, warns when "
+        "RMS exceeds 1 px or the views cover too little of the image, and stores the result.",
+    )
+    cal.add_argument(
+        "--camera", required=True, metavar="ID", help="camera id (as in the site file)"
+    )
+    cal.add_argument("images", nargs="+", type=Path, help="board images, all of one size")
+    cal.add_argument(
+        "--chessboard", default="9x6", metavar="COLSxROWS", help="inner corners (default 9x6)"
+    )
+    cal.add_argument(
+        "--charuco", metavar="SQXxSQY", help="use a ChArUco board of SQX x SQY squares"
+    )
+    cal.add_argument(
+        "--square-m", type=float, default=0.025, help="square side in metres (default 0.025)"
+    )
+    cal.add_argument("--marker-m", type=float, default=0.02, help="ChArUco marker side in metres")
+    cal.add_argument(
+        "--dictionary", default="DICT_6X6_250", help="ChArUco dictionary (default DICT_6X6_250)"
+    )
+    cal.add_argument("--fix-aspect-ratio", action="store_true", help="force fx = fy")
+    cal.add_argument("--out", type=Path, help="also write the calibration JSON here")
+
+    from worker.sim.scenarios import SCENARIOS
+
+    sim = add(
+        "sim",
+        cmd_sim,
+        "list or render simulated scenarios with ground truth",
+        "Render a simulated installation into a bundle (docs/bundle.md): `topside sim list` shows "
+        "the scenarios, `topside sim NAME --out DIR` renders one. Names: " + ", ".join(SCENARIOS),
+    )
+    sim.add_argument("name", help="scenario name, or 'list'")
+    sim.add_argument("--out", type=Path, help="bundle folder to write")
+    sim.add_argument(
+        "--camera",
+        choices=("hd", "thesis"),
+        default="hd",
+        help="1920x1080 or the thesis 936x594 camera",
+    )
+    sim.add_argument("--fps", type=float, default=30.0, help="frame rate (default 30)")
+    sim.add_argument("--duration", type=float, help="truncate to this many seconds")
+    sim.add_argument("--seed", type=int, default=0, help="random seed of the scene")
+
+    rep = add(
+        "replay",
+        cmd_replay,
+        "measure every video of a bundle, as a live worker would",
+        "Run each camera's video of a bundle through the measurement path of a live worker and "
+        "write one row per frame and pair seen (a frame where a pair is not seen has no row).",
+    )
+    rep.add_argument("bundle", type=Path, help="bundle folder (or its site.toml)")
+    rep.add_argument("--out", required=True, type=Path, help="offsets CSV to write")
+    rep.add_argument(
+        "--method",
+        choices=("joint", "marker"),
+        default="joint",
+        help="joint: both markers solved as parallel planes (default); marker: the thesis method",
+    )
+    rep.add_argument(
+        "--camera", action="append", metavar="ID", help="only this camera (repeatable)"
+    )
+
+    ev = add(
+        "eval",
+        cmd_eval,
+        "accuracy of offsets against truth (thesis metrics)",
+        "Per cone and axis: e_MAE, |e|_MAX, sigma_e (N-1), mu_e (thesis eqs 5.3-5.6), p95 |e|, "
+        "availability and lag in frames; per camera in its own pair frame, per cone fused.",
+    )
+    ev.add_argument("offsets", type=Path, help="offsets CSV from `topside replay`")
+    ev.add_argument("truth", type=Path, help="truth.csv of the bundle")
+
+    demo = add(
+        "demo",
+        cmd_demo,
+        "render a short simulated scene, replay it, print its accuracy",
+        "The main job for now: render a short simulated scenario, replay it through the "
+        "measurement path and print the accuracy table.",
+    )
+    demo.add_argument("--scenario", default="c2-p5", help="scenario (default c2-p5)")
+    demo.add_argument("--camera", choices=("hd", "thesis"), default="thesis")
+    demo.add_argument("--duration", type=float, default=8.0, help="seconds to render (default 8)")
+    demo.add_argument("--out", type=Path, help="working folder (default: a new temporary one)")
+
+    ms = add(
+        "marker-size",
+        cmd_marker_size,
+        "expected marker size in pixels (thesis eq. 4.1)",
+        "h_px = h_m f_mm / (l_m s_mm) s_px: the marker's size in the image for a lens and sensor.",
+    )
+    ms.add_argument("--marker-m", type=float, default=1.0, help="marker side (m, default 1.0)")
+    ms.add_argument("--focal-mm", type=float, required=True, help="lens focal length (mm)")
+    ms.add_argument("--distance-m", type=float, required=True, help="distance to the marker (m)")
+    ms.add_argument("--sensor-mm", type=float, required=True, help="sensor height (mm)")
+    ms.add_argument("--sensor-px", type=float, required=True, help="image height (px)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except UserError as exc:
+        print(f"topside {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

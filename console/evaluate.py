@@ -1,0 +1,238 @@
+"""Accuracy of measured offsets against ground truth, with the thesis metrics (eqs 5.3-5.6).
+
+Two views of the same rows: per camera in its own pair frame (in-plane x' and vertical z', the
+axes one camera sees well), and per cone in vessel axes after fusing the cameras of each frame.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from console.fusion import fuse
+from worker.geometry import yaw_matrix
+
+OFFSET_COLUMNS = (
+    "t_s",
+    "frame",
+    "cone",
+    "camera",
+    "pair",
+    "dx_m",
+    "dy_m",
+    "dz_m",
+    "sx_m",
+    "sy_m",
+    "sz_m",
+    "cxy_m2",
+    "cxz_m2",
+    "cyz_m2",
+    "lx_m",
+    "ly_m",
+    "lz_m",
+    "yaw_deg",
+    "jacket_px",
+    "topside_px",
+    "reproj_px",
+    "solution",
+    "method",
+)
+TRUTH_COLUMNS = ("t_s", "frame", "cone", "dx_m", "dy_m", "dz_m")
+MAX_LAG_FRAMES = 15
+
+
+class EvalError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class AxisStats:
+    group: str  # "cone A" or "cone A / cam1"
+    axis: str  # x, y, z (vessel) or x', z' (camera pair frame)
+    n: int
+    mae_m: float
+    max_m: float
+    sigma_m: float
+    mu_m: float
+    p95_m: float
+    avail_pct: float
+    lag_frames: int
+
+
+def axis_stats(
+    group: str, axis: str, measured: dict[int, float], truth: dict[int, float]
+) -> AxisStats:
+    """e_MAE, |e|_MAX, sigma_e (N-1), mu_e (thesis eqs 5.3-5.6), p95 |e|, availability, lag."""
+    frames = sorted(f for f in measured if f in truth)
+    if not frames:
+        nan = math.nan
+        return AxisStats(group, axis, 0, nan, nan, nan, nan, nan, 0.0, 0)
+    e = np.array([measured[f] - truth[f] for f in frames])
+    a = np.abs(e)
+    return AxisStats(
+        group=group,
+        axis=axis,
+        n=len(e),
+        mae_m=float(a.mean()),
+        max_m=float(a.max()),
+        sigma_m=float(e.std(ddof=1)) if len(e) > 1 else 0.0,
+        mu_m=float(e.mean()),
+        p95_m=float(np.percentile(a, 95)),
+        avail_pct=100.0 * len(frames) / len(truth),
+        lag_frames=lag_frames(measured, truth),
+    )
+
+
+def lag_frames(measured: dict[int, float], truth: dict[int, float]) -> int:
+    """The shift k (frames) for which measured(f) best matches truth(f - k); 0 when the truth
+    does not move enough to tell."""
+    t_values = np.array(list(truth.values()))
+    if t_values.size < 3 or np.ptp(t_values) < 1e-6:
+        return 0
+    best_k, best = 0, math.inf
+    for k in range(-MAX_LAG_FRAMES, MAX_LAG_FRAMES + 1):
+        pairs = [(v, truth[f - k]) for f, v in measured.items() if f - k in truth]
+        if len(pairs) < max(3, len(measured) // 2):
+            continue
+        m = float(np.mean([abs(v - t) for v, t in pairs]))
+        if m < best - 1e-12:
+            best_k, best = k, m
+    return best_k
+
+
+def _read_csv(path: Path, required: tuple[str, ...], what: str) -> list[dict[str, str]]:
+    try:
+        with path.open(newline="") as fh:
+            reader = csv.DictReader(fh)
+            missing = [c for c in required if c not in (reader.fieldnames or [])]
+            if missing:
+                raise EvalError(
+                    f"{path}: not a {what} file: missing column(s) {', '.join(missing)}"
+                )
+            return list(reader)
+    except OSError as exc:
+        raise EvalError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def _float(row: dict[str, str], key: str, path: Path, line: int) -> float:
+    try:
+        return float(row[key])
+    except (TypeError, ValueError):
+        raise EvalError(f"{path}:{line}: column {key}: not a number: {row[key]!r}") from None
+
+
+@dataclass
+class Evaluation:
+    per_camera: list[AxisStats]
+    per_cone: list[AxisStats]
+    overall_mae_m: float
+    overall_max_m: float
+    overall_avail_pct: float
+
+    def to_json(self) -> dict:
+        return {
+            "per_camera": [asdict(s) for s in self.per_camera],
+            "per_cone": [asdict(s) for s in self.per_cone],
+            "overall": {
+                "mae_m": self.overall_mae_m,
+                "max_m": self.overall_max_m,
+                "avail_pct": self.overall_avail_pct,
+            },
+        }
+
+
+def evaluate(offsets_path: Path, truth_path: Path) -> Evaluation:
+    offsets_path, truth_path = Path(offsets_path), Path(truth_path)
+    truth_rows = _read_csv(truth_path, TRUTH_COLUMNS, "truth")
+    rows = _read_csv(offsets_path, OFFSET_COLUMNS[:18], "offsets")
+    truth: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
+    for i, r in enumerate(truth_rows, start=2):
+        v = [_float(r, k, truth_path, i) for k in ("dx_m", "dy_m", "dz_m")]
+        truth[r["cone"]][int(_float(r, "frame", truth_path, i))] = np.array(v)
+    if not truth:
+        raise EvalError(f"{truth_path}: no truth rows")
+
+    per_frame: dict[tuple[str, int], list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
+    local: dict[tuple[str, str], dict[int, np.ndarray]] = defaultdict(dict)
+    yaw: dict[str, float] = {}
+    for i, r in enumerate(rows, start=2):
+        f = int(_float(r, "frame", offsets_path, i))
+        x = np.array([_float(r, k, offsets_path, i) for k in ("dx_m", "dy_m", "dz_m")])
+        s = [_float(r, k, offsets_path, i) for k in ("sx_m", "sy_m", "sz_m")]
+        cxy, cxz, cyz = (_float(r, k, offsets_path, i) for k in ("cxy_m2", "cxz_m2", "cyz_m2"))
+        C = np.array([[s[0] ** 2, cxy, cxz], [cxy, s[1] ** 2, cyz], [cxz, cyz, s[2] ** 2]])
+        per_frame[(r["cone"], f)].append((x, C))
+        local[(r["cone"], r["camera"])][f] = np.array(
+            [_float(r, k, offsets_path, i) for k in ("lx_m", "ly_m", "lz_m")]
+        )
+        yaw[r["camera"]] = _float(r, "yaw_deg", offsets_path, i)
+
+    per_camera: list[AxisStats] = []
+    for (cone, cam), values in sorted(local.items()):
+        if cone not in truth:
+            raise EvalError(f"{offsets_path}: cone {cone} has no truth in {truth_path}")
+        R_inv = yaw_matrix(yaw[cam]).T
+        t_local = {f: R_inv @ v for f, v in truth[cone].items()}
+        for k, axis in ((0, "x'"), (2, "z'"), (1, "depth")):
+            per_camera.append(
+                axis_stats(
+                    f"cone {cone} / {cam}",
+                    axis,
+                    {f: v[k] for f, v in values.items()},
+                    {f: v[k] for f, v in t_local.items()},
+                )
+            )
+
+    per_cone: list[AxisStats] = []
+    all_abs: list[float] = []
+    avail = []
+    for cone in sorted(truth):
+        fused = {
+            f: fuse([m[0] for m in ms], [m[1] for m in ms])[0]
+            for (c, f), ms in per_frame.items()
+            if c == cone
+        }
+        for k, axis in enumerate("xyz"):
+            st = axis_stats(
+                f"cone {cone}",
+                axis,
+                {f: v[k] for f, v in fused.items()},
+                {f: v[k] for f, v in truth[cone].items()},
+            )
+            per_cone.append(st)
+            all_abs += [abs(v[k] - truth[cone][f][k]) for f, v in fused.items() if f in truth[cone]]
+        avail.append(100.0 * sum(1 for f in fused if f in truth[cone]) / len(truth[cone]))
+    monitored = [a for a, c in zip(avail, sorted(truth), strict=True) if c in {k[0] for k in local}]
+    return Evaluation(
+        per_camera=per_camera,
+        per_cone=per_cone,
+        overall_mae_m=float(np.mean(all_abs)) if all_abs else math.nan,
+        overall_max_m=float(np.max(all_abs)) if all_abs else math.nan,
+        overall_avail_pct=float(np.mean(monitored)) if monitored else 0.0,
+    )
+
+
+def format_table(ev: Evaluation) -> str:
+    head = f"{'group':<22}{'axis':<7}{'n':>6}{'MAE':>8}{'MAX':>8}{'sigma':>8}{'mu':>8}"
+    head += f"{'p95':>8}{'avail%':>8}{'lag':>5}"
+    lines = ["errors in metres; x', z' are a camera's in-plane axes, depth its optical axis", head]
+    for title, stats in (
+        ("per camera (pair frame)", ev.per_camera),
+        ("per cone, fused (vessel axes)", ev.per_cone),
+    ):
+        lines.append(f"-- {title}")
+        for s in stats:
+            lines.append(
+                f"{s.group:<22}{s.axis:<7}{s.n:>6}{s.mae_m:>8.3f}{s.max_m:>8.3f}{s.sigma_m:>8.3f}"
+                f"{s.mu_m:>8.3f}{s.p95_m:>8.3f}{s.avail_pct:>8.1f}{s.lag_frames:>5}"
+            )
+    lines.append(
+        f"overall MAE={ev.overall_mae_m:.3f} m MAX={ev.overall_max_m:.3f} m "
+        f"avail={ev.overall_avail_pct:.1f}%"
+    )
+    return "\n".join(lines)

@@ -1,0 +1,101 @@
+"""Replay a bundle: every camera's video through the live measurement path, to a CSV of offsets."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Callable
+from pathlib import Path
+
+from console.evaluate import OFFSET_COLUMNS
+from db.site import Site, parse_site
+from worker.calibration import Calibration, CalibrationError
+from worker.measure import CameraMeasurer, PairMeasurement
+from worker.sources import SourceError, open_source
+
+
+class ReplayError(RuntimeError):
+    pass
+
+
+def measurement_row(m: PairMeasurement, yaw_deg: float) -> dict:
+    s = m.sigma_m
+    C = m.cov_m2
+    return {
+        "t_s": f"{m.t_s:.6f}",
+        "frame": m.frame,
+        "cone": m.cone,
+        "camera": m.camera,
+        "pair": m.pair,
+        "dx_m": f"{m.offset_m[0]:.6f}",
+        "dy_m": f"{m.offset_m[1]:.6f}",
+        "dz_m": f"{m.offset_m[2]:.6f}",
+        "sx_m": f"{s[0]:.6f}",
+        "sy_m": f"{s[1]:.6f}",
+        "sz_m": f"{s[2]:.6f}",
+        "cxy_m2": f"{C[0, 1]:.9g}",
+        "cxz_m2": f"{C[0, 2]:.9g}",
+        "cyz_m2": f"{C[1, 2]:.9g}",
+        "lx_m": f"{m.local_m[0]:.6f}",
+        "ly_m": f"{m.local_m[1]:.6f}",
+        "lz_m": f"{m.local_m[2]:.6f}",
+        "yaw_deg": yaw_deg,
+        "jacket_px": f"{m.jacket_px:.1f}",
+        "topside_px": f"{m.topside_px:.1f}",
+        "reproj_px": f"{m.reproj_px:.3f}",
+        "solution": m.solution,
+        "method": m.method,
+    }
+
+
+def load_bundle_site(bundle: Path) -> Site:
+    path = bundle / "site.toml" if bundle.is_dir() else bundle
+    if not path.is_file():
+        raise ReplayError(f"{bundle}: not a bundle (no site.toml): make one with `topside sim`")
+    return parse_site(path)
+
+
+def replay(
+    bundle: Path,
+    out: Path,
+    *,
+    method: str = "joint",
+    cameras: list[str] | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> int:
+    """Writes one row per frame and pair seen; returns the number of rows."""
+    site = load_bundle_site(Path(bundle))
+    chosen = [site.camera(c) for c in cameras] if cameras else list(site.cameras)
+    plan = []
+    for cam in chosen:
+        path = cam.calibration_path(site)
+        if path is None:
+            raise ReplayError(f"{site.path}: camera {cam.id} has no calibration")
+        try:
+            calib = Calibration.load(path)
+        except CalibrationError as exc:
+            raise ReplayError(f"camera {cam.id}: {exc}") from None
+        source = open_source(cam.source, site.path.parent)
+        try:
+            total = source.frame_count()
+        except SourceError as exc:
+            raise ReplayError(f"camera {cam.id}: {exc}") from None
+        plan.append((cam, calib, source, total))
+
+    rows = 0
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with out.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=OFFSET_COLUMNS)
+        writer.writeheader()
+        for cam, calib, source, total in plan:
+            measurer = CameraMeasurer(site, cam, calib, method=method)
+            try:
+                for index, t_s, image in source.frames():
+                    result = measurer.measure(image, t_s, index)
+                    for m in result.pairs:
+                        writer.writerow(measurement_row(m, cam.yaw_deg))
+                        rows += 1
+                    if progress:
+                        progress(cam.id, index + 1, total)
+            except (SourceError, CalibrationError) as exc:
+                raise ReplayError(f"camera {cam.id}: {exc}") from None
+    return rows

@@ -1,0 +1,189 @@
+"""The SQLite store: sites, cones, marker pairs, cameras and calibrations.
+
+sqlite-utils with versioned migrations; every connection runs in WAL with synchronous=NORMAL so
+a reader (a console, an export) never blocks the writer.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+import sqlite_utils
+from sqlite_utils import Migrations
+
+from db.site import Site
+from worker.calibration import Calibration
+
+DB_ENV = "TOPSIDE_DB"
+DEFAULT_DB = "topside.sqlite"
+
+migrations = Migrations("topside")
+
+
+@migrations()
+def m001_site(db: sqlite_utils.Database) -> None:
+    db["sites"].create(
+        {"id": int, "name": str, "path": str, "dictionary": str, "toml": str, "imported_at": str},
+        pk="id",
+    )
+    db["cones"].create(
+        {
+            "site_id": int,
+            "name": str,
+            "x_m": float,
+            "y_m": float,
+            "z_m": float,
+            "d_max_m": float,
+            "d_min_m": float,
+            "s_m": float,
+            "tolerance_m": float,
+        },
+        pk=("site_id", "name"),
+        foreign_keys=[("site_id", "sites", "id")],
+    )
+    db["marker_pairs"].create(
+        {
+            "site_id": int,
+            "id": str,
+            "cone": str,
+            "jacket_marker": int,
+            "topside_marker": int,
+            "marker_size_m": float,
+            "h_m": float,
+        },
+        pk=("site_id", "id"),
+        foreign_keys=[("site_id", "sites", "id")],
+    )
+    db["cameras"].create(
+        {
+            "site_id": int,
+            "id": str,
+            "source": str,
+            "calibration": str,
+            "pairs": str,
+            "singles": str,
+            "yaw_deg": float,
+            "axes": str,
+            "pose": str,
+        },
+        pk=("site_id", "id"),
+        foreign_keys=[("site_id", "sites", "id")],
+    )
+    db["calibrations"].create(
+        {
+            "id": int,
+            "camera": str,
+            "width_px": int,
+            "height_px": int,
+            "K": str,
+            "dist": str,
+            "rms_px": float,
+            "per_view_px": str,
+            "method": str,
+            "calibrated_at": str,
+            "stored_at": str,
+        },
+        pk="id",
+    )
+    db["calibrations"].create_index(["camera", "stored_at"])
+
+
+def db_path(explicit: str | os.PathLike | None = None) -> Path:
+    """The store named by --db, else $TOPSIDE_DB, else ./topside.sqlite."""
+    return Path(explicit or os.environ.get(DB_ENV) or DEFAULT_DB)
+
+
+def open_store(path: str | os.PathLike | None = None) -> sqlite_utils.Database:
+    p = db_path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fresh = not p.exists()
+    db = sqlite_utils.Database(p)
+    if fresh:
+        os.chmod(p, 0o600)
+    db.execute("PRAGMA journal_mode=WAL")
+    db.execute("PRAGMA synchronous=NORMAL")
+    db.execute("PRAGMA foreign_keys=ON")
+    db.execute("PRAGMA busy_timeout=5000")
+    migrations.apply(db)
+    return db
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def import_site(db: sqlite_utils.Database, site: Site) -> int:
+    """Stores a validated site (and the calibrations it names); returns the site's row id."""
+    with db.atomic():
+        site_id = (
+            db["sites"]
+            .insert(
+                {
+                    "name": site.name,
+                    "path": str(site.path.resolve()),
+                    "dictionary": site.dictionary,
+                    "toml": site.path.read_text(),
+                    "imported_at": _now(),
+                }
+            )
+            .last_pk
+        )
+        db["cones"].insert_all({"site_id": site_id, **asdict(c)} for c in site.cones)
+        db["marker_pairs"].insert_all({"site_id": site_id, **asdict(p)} for p in site.pairs)
+        for cam in site.cameras:
+            db["cameras"].insert(
+                {
+                    "site_id": site_id,
+                    "id": cam.id,
+                    "source": cam.source,
+                    "calibration": cam.calibration,
+                    "pairs": json.dumps(cam.pairs),
+                    "singles": json.dumps(cam.singles),
+                    "yaw_deg": cam.yaw_deg,
+                    "axes": json.dumps(cam.axes),
+                    "pose": json.dumps(asdict(cam.pose)) if cam.pose else None,
+                }
+            )
+            path = cam.calibration_path(site)
+            if path is not None and path.is_file():
+                store_calibration(db, cam.id, Calibration.load(path))
+    return int(site_id)
+
+
+def store_calibration(db: sqlite_utils.Database, camera: str, calib: Calibration) -> int:
+    row = {
+        "camera": camera,
+        "width_px": calib.width_px,
+        "height_px": calib.height_px,
+        "K": json.dumps(calib.K.tolist()),
+        "dist": json.dumps(calib.dist.tolist()),
+        "rms_px": calib.rms_px,
+        "per_view_px": json.dumps(calib.per_view_px),
+        "method": calib.method,
+        "calibrated_at": calib.calibrated_at,
+        "stored_at": _now(),
+    }
+    return int(db["calibrations"].insert(row).last_pk)
+
+
+def latest_calibration(db: sqlite_utils.Database, camera: str) -> Calibration | None:
+    rows = list(db["calibrations"].rows_where("camera = ?", [camera], order_by="id desc", limit=1))
+    if not rows:
+        return None
+    r = rows[0]
+    return Calibration.from_json(
+        {
+            "image_size_px": [r["width_px"], r["height_px"]],
+            "K": json.loads(r["K"]),
+            "dist": json.loads(r["dist"]),
+            "rms_px": r["rms_px"],
+            "calibrated_at": r["calibrated_at"],
+            "method": r["method"],
+            "per_view_px": json.loads(r["per_view_px"] or "{}"),
+        },
+        where=f"store calibration {r['id']}",
+    )

@@ -1,0 +1,175 @@
+"""One camera's frames -> marker-pair offsets in vessel axes. The code path of live workers and
+of `topside replay`: both call `CameraMeasurer.measure` on every frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from db.site import Camera, Site
+from worker.calibration import Calibration
+from worker.detect import Detection, detect, make_detector
+from worker.geometry import (
+    MARKER_TO_LOCAL,
+    camera_rotation,
+    covariance_to_vessel,
+    local_to_vessel,
+    marker_to_local,
+)
+from worker.pose import MarkerPose, solve_marker, solve_pair_joint, solve_pair_separate
+
+METHODS = ("joint", "marker")
+# A confident normal is trusted as the prior for this many frames.
+PRIOR_FRAMES = 30
+
+
+@dataclass(frozen=True)
+class PairMeasurement:
+    t_s: float
+    frame: int
+    camera: str
+    pair: str
+    cone: str
+    offset_m: np.ndarray  # (3,) dx, dy, dz in vessel axes, from the set-down position
+    cov_m2: np.ndarray  # 3x3, vessel axes
+    local_m: np.ndarray  # (3,) x', y' (depth), z' in the camera's pair frame
+    jacket_px: float  # side lengths in px
+    topside_px: float
+    jacket_area_px2: float
+    topside_area_px2: float
+    reproj_px: float
+    solution: str  # e.g. "W:clear/0 S:prior/1"
+    method: str
+
+    @property
+    def sigma_m(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.cov_m2))
+
+
+@dataclass(frozen=True)
+class SingleMeasurement:
+    """A single marker's centre in vessel axes, from a camera of known pose (thesis F.2)."""
+
+    t_s: float
+    frame: int
+    camera: str
+    single: str
+    position_m: np.ndarray  # (3,)
+    side_px: float
+    reproj_px: float
+
+
+@dataclass
+class FrameResult:
+    frame: int
+    t_s: float
+    detections: list[Detection]
+    pairs: list[PairMeasurement] = field(default_factory=list)
+    singles: list[SingleMeasurement] = field(default_factory=list)
+    unknown_ids: list[int] = field(default_factory=list)
+    duplicate_ids: list[int] = field(default_factory=list)
+
+
+class CameraMeasurer:
+    """Holds one camera's site entry, calibration, detector and pose priors between frames."""
+
+    def __init__(self, site: Site, camera: Camera, calibration: Calibration, method: str = "joint"):
+        if method not in METHODS:
+            raise ValueError(f"unknown method '{method}' (methods: {', '.join(METHODS)})")
+        self.site = site
+        self.camera = camera
+        self.calibration = calibration
+        self.method = method
+        self.detector = make_detector(site.dictionary)
+        self.pairs = [site.pair(p) for p in camera.pairs]
+        self.singles = [site.single(s) for s in camera.singles]
+        self.expected_ids = {m for p in self.pairs for m in (p.jacket_marker, p.topside_marker)}
+        self.expected_ids |= {s.marker for s in self.singles}
+        self.site_ids = {m for p in site.pairs for m in (p.jacket_marker, p.topside_marker)}
+        self.site_ids |= {s.marker for s in site.singles}
+        self._prior: dict[int, tuple[int, np.ndarray]] = {}  # id -> (frame, normal)
+
+    def _prior_normal(self, marker_id: int, frame: int) -> np.ndarray | None:
+        entry = self._prior.get(marker_id)
+        if entry and frame - entry[0] <= PRIOR_FRAMES:
+            return entry[1]
+        return None
+
+    def _solve(self, det: Detection, size_m: float, frame: int, partner: MarkerPose | None):
+        K, dist = self.calibration.K, self.calibration.dist
+        prior = self._prior_normal(det.marker_id, frame)
+        if prior is None and partner is not None and partner.reason == "clear":
+            prior = partner.pose.normal
+        pose = solve_marker(det.marker_id, det.corners_px, size_m, K, dist, prior)
+        if pose.reason in ("clear", "prior"):
+            self._prior[det.marker_id] = (frame, pose.pose.normal)
+        return pose
+
+    def measure(self, image: np.ndarray, t_s: float, frame: int) -> FrameResult:
+        self.calibration.check_frame(image, where=f"camera {self.camera.id} frame {frame}")
+        detections = detect(self.detector, image)
+        by_id: dict[int, list[Detection]] = {}
+        for d in detections:
+            by_id.setdefault(d.marker_id, []).append(d)
+        result = FrameResult(frame, t_s, detections)
+        result.duplicate_ids = sorted(i for i, ds in by_id.items() if len(ds) > 1)
+        result.unknown_ids = sorted(i for i in by_id if i not in self.expected_ids)
+        unique = {i: ds[0] for i, ds in by_id.items() if len(ds) == 1}
+        for pair in self.pairs:
+            dw, ds = unique.get(pair.jacket_marker), unique.get(pair.topside_marker)
+            if dw is None or ds is None:
+                continue
+            result.pairs.append(self._measure_pair(pair, dw, ds, t_s, frame))
+        for single in self.singles:
+            det = unique.get(single.marker)
+            if det is not None:
+                result.singles.append(self._measure_single(single, det, t_s, frame))
+        return result
+
+    def _measure_pair(self, pair, dw: Detection, ds: Detection, t_s: float, frame: int):
+        K, dist = self.calibration.K, self.calibration.dist
+        first = self._solve(dw, pair.marker_size_m, frame, None)
+        second = self._solve(ds, pair.marker_size_m, frame, first)
+        if first.reason != "clear" and second.reason == "clear":
+            first = self._solve(dw, pair.marker_size_m, frame, second)
+        if self.method == "joint":
+            sol = solve_pair_joint(first, second, K, dist)
+        else:
+            sol = solve_pair_separate(first, second, K, dist)
+        local = marker_to_local(sol.w_t_s, pair.h_m)
+        cov_local = MARKER_TO_LOCAL @ sol.cov_w @ MARKER_TO_LOCAL.T
+        yaw = self.camera.yaw_deg
+        return PairMeasurement(
+            t_s=t_s,
+            frame=frame,
+            camera=self.camera.id,
+            pair=pair.id,
+            cone=pair.cone,
+            offset_m=local_to_vessel(local, yaw),
+            cov_m2=covariance_to_vessel(cov_local, yaw),
+            local_m=local,
+            jacket_px=first.side_px,
+            topside_px=second.side_px,
+            jacket_area_px2=first.area_px2,
+            topside_area_px2=second.area_px2,
+            reproj_px=sol.reproj_px,
+            solution=f"W:{first.reason}/{first.chosen} S:{second.reason}/{second.chosen}",
+            method=self.method,
+        )
+
+    def _measure_single(self, single, det: Detection, t_s: float, frame: int):
+        pose = self._solve(det, single.marker_size_m, frame, None)
+        cam_pose = self.camera.pose
+        R_VC = camera_rotation(cam_pose.yaw_deg, cam_pose.pitch_deg, cam_pose.roll_deg)
+        p_cam = np.array([cam_pose.x_m, cam_pose.y_m, cam_pose.z_m])
+        return SingleMeasurement(
+            t_s=t_s,
+            frame=frame,
+            camera=self.camera.id,
+            single=single.id,
+            position_m=p_cam + R_VC @ pose.pose.t,
+            side_px=pose.side_px,
+            reproj_px=pose.pose.reproj_px,
+        )

@@ -1,0 +1,223 @@
+"""Marker poses, the planar ambiguity, and the joint solve of a marker pair.
+
+A square marker seen nearly face-on has two poses that fit its four corners almost equally well
+(IPPE returns both, mirrored about the line of sight). We keep both and choose by an explicit
+rule (`choose`). The pair offset then comes either from two independent marker poses (the
+thesis method) or from one joint solve of both markers' eight corners sharing one orientation,
+which takes the orientation from points metres apart instead of one marker's width.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from worker.geometry import marker_object_points, relative_position
+
+# A second IPPE solution this many times worse (RMS px) than the first is ruled out by the image.
+RATIO_CLEAR = 4.0
+# Assumed corner noise (px, 1 sigma) when turning the pose Jacobian into a covariance.
+CORNER_SIGMA_PX = 0.25
+
+
+@dataclass(frozen=True)
+class Candidate:
+    R: np.ndarray  # R_CM, 3x3
+    t: np.ndarray  # t_CM, (3,) m
+    reproj_px: float  # RMS over the four corners
+
+    @property
+    def normal(self) -> np.ndarray:
+        return self.R[:, 2]
+
+
+@dataclass(frozen=True)
+class MarkerPose:
+    marker_id: int
+    size_m: float
+    corners_px: np.ndarray  # (4, 2)
+    best: Candidate  # the lower reprojection error
+    other: Candidate
+    chosen: int  # 0 = best, 1 = other
+    reason: str  # "clear", "prior", "unresolved"
+
+    @property
+    def pose(self) -> Candidate:
+        return self.best if self.chosen == 0 else self.other
+
+    @property
+    def ratio(self) -> float:
+        return self.other.reproj_px / max(self.best.reproj_px, 1e-9)
+
+    @property
+    def area_px2(self) -> float:
+        return float(cv2.contourArea(self.corners_px.astype(np.float32)))
+
+    @property
+    def side_px(self) -> float:
+        c = self.corners_px
+        return float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+
+
+def ippe_candidates(
+    corners_px: np.ndarray, size_m: float, K: np.ndarray, dist: np.ndarray
+) -> tuple[Candidate, Candidate]:
+    """Both IPPE_SQUARE solutions for one marker, best reprojection error first."""
+    obj = marker_object_points(size_m)
+    img = np.asarray(corners_px, dtype=np.float64).reshape(4, 1, 2)
+    n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    cands = [
+        Candidate(cv2.Rodrigues(rvecs[i])[0], tvecs[i].reshape(3), float(errs[i][0]))
+        for i in range(n)
+    ]
+    cands.sort(key=lambda c: c.reproj_px)
+    if len(cands) == 1:
+        cands.append(cands[0])
+    return cands[0], cands[1]
+
+
+def choose(best: Candidate, other: Candidate, prior_normal: np.ndarray | None) -> tuple[int, str]:
+    """The ambiguity rule.
+
+    1. If the image rules one solution out (error ratio >= RATIO_CLEAR), take the better one.
+    2. Otherwise, if an expected normal is known (this marker's last confident normal, or the
+       confident normal of the other marker of its pair, which is mounted parallel), take the
+       solution whose normal is nearer to it.
+    3. Otherwise take the lower error, and say it is unresolved.
+    """
+    ratio = other.reproj_px / max(best.reproj_px, 1e-9)
+    if ratio >= RATIO_CLEAR:
+        return 0, "clear"
+    if prior_normal is not None:
+        d_best = float(np.dot(best.normal, prior_normal))
+        d_other = float(np.dot(other.normal, prior_normal))
+        return (0 if d_best >= d_other else 1), "prior"
+    return 0, "unresolved"
+
+
+def solve_marker(
+    marker_id: int,
+    corners_px: np.ndarray,
+    size_m: float,
+    K: np.ndarray,
+    dist: np.ndarray,
+    prior_normal: np.ndarray | None = None,
+) -> MarkerPose:
+    best, other = ippe_candidates(corners_px, size_m, K, dist)
+    chosen, reason = choose(best, other, prior_normal)
+    return MarkerPose(
+        marker_id, size_m, np.asarray(corners_px, np.float64), best, other, chosen, reason
+    )
+
+
+@dataclass(frozen=True)
+class PairSolution:
+    """The topside marker S relative to the jacket marker W, in W's frame."""
+
+    w_t_s: np.ndarray  # (3,) m
+    cov_w: np.ndarray  # 3x3 m^2, in W's frame
+    reproj_px: float  # RMS over all eight corners
+    R_CW: np.ndarray
+    t_CW: np.ndarray
+
+
+def _project(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K, dist):
+    img, jac = cv2.projectPoints(obj, rvec, tvec, K, dist)
+    return img.reshape(-1), jac[:, :6]
+
+
+def _marker_cov(obj: np.ndarray, cand: Candidate, K, dist) -> np.ndarray:
+    """6x6 covariance of (rvec, tvec) of one marker from its four corners."""
+    rvec = cv2.Rodrigues(cand.R)[0]
+    _, J = _project(obj, rvec, cand.t, K, dist)
+    return CORNER_SIGMA_PX**2 * np.linalg.pinv(J.T @ J)
+
+
+def solve_pair_separate(
+    jacket: MarkerPose, topside: MarkerPose, K: np.ndarray, dist: np.ndarray
+) -> PairSolution:
+    """The thesis method: two independent marker poses, W_t_S = R_CW^T (t_CS - t_CW)."""
+    w, s = jacket.pose, topside.pose
+    w_t_s = relative_position(w.R, w.t, s.t)
+    obj_w, obj_s = marker_object_points(jacket.size_m), marker_object_points(topside.size_m)
+    cov = np.zeros((12, 12))
+    cov[:6, :6] = _marker_cov(obj_w, w, K, dist)
+    cov[6:, 6:] = _marker_cov(obj_s, s, K, dist)
+    rw, rs = cv2.Rodrigues(w.R)[0].reshape(3), cv2.Rodrigues(s.R)[0].reshape(3)
+    x0 = np.concatenate([rw, w.t, rs, s.t])
+
+    def offset(x: np.ndarray) -> np.ndarray:
+        return relative_position(cv2.Rodrigues(x[:3])[0], x[3:6], x[9:12])
+
+    G = np.zeros((3, 12))
+    for i in range(12):
+        dx = np.zeros(12)
+        dx[i] = 1e-6
+        G[:, i] = (offset(x0 + dx) - offset(x0 - dx)) / 2e-6
+    errs = [jacket.pose.reproj_px, topside.pose.reproj_px]
+    return PairSolution(w_t_s, G @ cov @ G.T, float(np.sqrt(np.mean(np.square(errs)))), w.R, w.t)
+
+
+def solve_pair_joint(
+    jacket: MarkerPose,
+    topside: MarkerPose,
+    K: np.ndarray,
+    dist: np.ndarray,
+    iterations: int = 12,
+) -> PairSolution:
+    """Both markers at once as parallel planes sharing one orientation (9 unknowns, 16 residuals).
+
+    Unknowns: R_CW (rvec), t_CW and d = W_t_S. The topside corners are R (X + d) + t. Started
+    from each marker's chosen pose; Levenberg-Marquardt on cv2.projectPoints' Jacobian.
+    """
+    obj_w = marker_object_points(jacket.size_m)
+    obj_s = marker_object_points(topside.size_m)
+    img = np.concatenate([jacket.corners_px, topside.corners_px]).reshape(-1)
+
+    def residual_and_jacobian(x: np.ndarray):
+        rvec, tvec, d = x[:3], x[3:6], x[6:9]
+        proj, J6 = _project(np.concatenate([obj_w, obj_s + d]), rvec, tvec, K, dist)
+        R = cv2.Rodrigues(rvec)[0]
+        Jd = np.zeros((16, 3))
+        Jd[8:] = J6[8:, 3:6] @ R
+        return proj - img, np.hstack([J6, Jd])
+
+    starts = []
+    for base in (jacket.pose, topside.pose):
+        rvec = cv2.Rodrigues(base.R)[0].reshape(3)
+        d0 = relative_position(jacket.pose.R, jacket.pose.t, topside.pose.t)
+        t0 = jacket.pose.t if base is jacket.pose else topside.pose.t - base.R @ d0
+        starts.append(np.concatenate([rvec, t0, d0]))
+
+    best_x, best_cost, best_J = None, np.inf, None
+    for x in starts:
+        lam = 1e-3
+        r, J = residual_and_jacobian(x)
+        cost = float(r @ r)
+        for _ in range(iterations):
+            H = J.T @ J
+            g = J.T @ r
+            step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), -g)
+            x_new = x + step
+            r_new, J_new = residual_and_jacobian(x_new)
+            cost_new = float(r_new @ r_new)
+            if cost_new < cost:
+                x, r, J, cost = x_new, r_new, J_new, cost_new
+                lam = max(lam / 10, 1e-9)
+                if np.max(np.abs(step)) < 1e-10:
+                    break
+            else:
+                lam *= 10
+        if cost < best_cost:
+            best_x, best_cost, best_J = x, cost, J
+    cov = CORNER_SIGMA_PX**2 * np.linalg.pinv(best_J.T @ best_J)
+    R_CW = cv2.Rodrigues(best_x[:3])[0]
+    return PairSolution(
+        best_x[6:9].copy(),
+        cov[6:9, 6:9],
+        float(np.sqrt(best_cost / 16)),
+        R_CW,
+        best_x[3:6].copy(),
+    )
