@@ -347,7 +347,8 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
             r.problem("pair", i, "id", f"{label}.id", f"pair '{e['id']}' defined twice")
         if all(k in e for k in _PAIR_FIELDS):
             pairs.append(Pair(**e))
-    pair_ids = {p.id for p in pairs}
+    # Entries with problems of their own still count as known, so no error cascades from them.
+    pair_ids = {raw.get("id") for raw in entries("pair") if isinstance(raw, dict)}
 
     singles: list[Single] = []
     for i, raw in enumerate(entries("single")):
@@ -359,7 +360,7 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
             claim_marker("single", i, "marker", f"single[{i}].marker", e["marker"])
         if all(k in e for k in _SINGLE_FIELDS):
             singles.append(Single(**e))
-    single_ids = {s.id for s in singles}
+    single_ids = {raw.get("id") for raw in entries("single") if isinstance(raw, dict)}
 
     cameras: list[Camera] = []
     for i, raw in enumerate(entries("camera")):

@@ -16,8 +16,12 @@ import numpy as np
 
 from worker.geometry import marker_object_points, relative_position
 
-# A second IPPE solution this many times worse (RMS px) than the first is ruled out by the image.
-RATIO_CLEAR = 4.0
+# The image rules the second IPPE solution out when its RMS error is both this many times and this
+# many px worse than the first. The margin in px matters: on small markers both errors are tiny and
+# their ratio is noise (measured: 40 px markers give wrong-first ratios up to 30, but margins under
+# 0.3 px at 0.3 px corner noise).
+RATIO_CLEAR = 2.0
+CLEAR_MARGIN_PX = 0.5
 # Assumed corner noise (px, 1 sigma) when turning the pose Jacobian into a covariance.
 CORNER_SIGMA_PX = 0.25
 
@@ -81,14 +85,15 @@ def ippe_candidates(
 def choose(best: Candidate, other: Candidate, prior_normal: np.ndarray | None) -> tuple[int, str]:
     """The ambiguity rule.
 
-    1. If the image rules one solution out (error ratio >= RATIO_CLEAR), take the better one.
+    1. If the image rules one solution out (error ratio >= RATIO_CLEAR and worse by at least
+       CLEAR_MARGIN_PX), take the better one.
     2. Otherwise, if an expected normal is known (this marker's last confident normal, or the
        confident normal of the other marker of its pair, which is mounted parallel), take the
        solution whose normal is nearer to it.
     3. Otherwise take the lower error, and say it is unresolved.
     """
     ratio = other.reproj_px / max(best.reproj_px, 1e-9)
-    if ratio >= RATIO_CLEAR:
+    if ratio >= RATIO_CLEAR and other.reproj_px - best.reproj_px >= CLEAR_MARGIN_PX:
         return 0, "clear"
     if prior_normal is not None:
         d_best = float(np.dot(best.normal, prior_normal))

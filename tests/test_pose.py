@@ -1,0 +1,134 @@
+"""The planar ambiguity rule and the joint pair solve, on exactly projected corners with noise."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from worker.geometry import angle_between_deg, marker_object_points
+from worker.pose import (
+    CLEAR_MARGIN_PX,
+    RATIO_CLEAR,
+    Candidate,
+    choose,
+    solve_marker,
+    solve_pair_joint,
+    solve_pair_separate,
+)
+
+K = np.array([[1000.0, 0.0, 320.0], [0.0, 1000.0, 240.0], [0.0, 0.0, 1.0]])
+DIST = np.zeros(5)
+NOISE_PX = 0.3
+
+
+def facing_camera(tilt_deg: float) -> np.ndarray:
+    """R_CM of an upright marker facing the camera, turned tilt_deg about its vertical axis."""
+    base = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+    a = math.radians(tilt_deg)
+    turn = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    return base @ turn
+
+
+def project(R: np.ndarray, t: np.ndarray, size_m: float = 1.0) -> np.ndarray:
+    img, _ = cv2.projectPoints(marker_object_points(size_m), cv2.Rodrigues(R)[0], t, K, DIST)
+    return img.reshape(4, 2)
+
+
+def noise(rng: np.random.Generator) -> np.ndarray:
+    return rng.normal(0, NOISE_PX, (4, 2))
+
+
+def mirrored(normal: np.ndarray, R: np.ndarray, t: np.ndarray) -> bool:
+    """True when a pose normal is nearer the mirror image (about the line of sight) of the true
+    normal than the true normal itself: the planar ambiguity, not noise."""
+    v = t / np.linalg.norm(t)
+    true = R[:, 2]
+    mirror = 2 * (true @ v) * v - true
+    return angle_between_deg(normal, true) > angle_between_deg(normal, mirror)
+
+
+def test_small_marker_near_face_on_is_often_mirrored_by_lowest_error_alone():
+    """The issue's measurement: 60 px markers at 10 degrees pick the wrong pose ~1/4 of frames."""
+    rng = np.random.default_rng(7)
+    R, t = facing_camera(10.0), np.array([0.0, 0.0, 1000.0 / 60])
+    n = 400
+    by_error = sum(
+        mirrored(solve_marker(1, project(R, t) + noise(rng), 1.0, K, DIST).best.normal, R, t)
+        for _ in range(n)
+    )
+    assert 0.10 < by_error / n < 0.45
+
+
+def test_temporal_prior_resolves_the_mirrored_pose():
+    """Frame by frame, a prior from a confident earlier frame (the marker at 10 m, clear) keeps
+    the choice right when the marker is far and ambiguous."""
+    rng = np.random.default_rng(8)
+    R = facing_camera(10.0)
+    near = solve_marker(1, project(R, np.array([0.0, 0.0, 5.0])), 1.0, K, DIST)
+    assert near.reason == "clear"
+    prior = near.pose.normal
+    t = np.array([0.0, 0.0, 1000.0 / 60])
+    n, bad, unresolved_without_prior = 400, 0, 0
+    for _ in range(n):
+        corners = project(R, t) + noise(rng)
+        pose = solve_marker(1, corners, 1.0, K, DIST, prior)
+        bad += mirrored(pose.pose.normal, R, t)
+        unresolved_without_prior += solve_marker(1, corners, 1.0, K, DIST).reason == "unresolved"
+        if pose.reason in ("clear", "prior"):
+            prior = pose.pose.normal
+    assert bad / n < 0.01
+    # Without the prior the rule says so rather than guessing silently.
+    assert unresolved_without_prior > n // 2
+
+
+def test_choose_prefers_a_clear_image_over_the_prior():
+    a = Candidate(np.eye(3), np.zeros(3), 0.1)
+    b = Candidate(np.diag([1.0, -1.0, -1.0]), np.zeros(3), 0.1 + CLEAR_MARGIN_PX)
+    assert choose(a, b, prior_normal=b.normal) == (0, "clear")
+    # Many times worse but by less than the margin: the image does not decide (small markers).
+    b_close = Candidate(b.R, b.t, 0.1 + 0.9 * CLEAR_MARGIN_PX)
+    assert b_close.reproj_px / a.reproj_px > RATIO_CLEAR
+    assert choose(a, b_close, prior_normal=b.normal) == (1, "prior")
+    assert choose(a, b_close, prior_normal=a.normal) == (0, "prior")
+    assert choose(a, b_close, prior_normal=None) == (0, "unresolved")
+
+
+def pair_errors(side_px: float, n: int, seed: int) -> tuple[np.ndarray, np.ndarray, list]:
+    """Offset errors (W frame) of both methods over n noisy views of one pair, h = 2.5 m."""
+    rng = np.random.default_rng(seed)
+    R = facing_camera(10.0)
+    t_w = np.array([0.0, 1.25, 1000.0 / side_px])
+    d = np.array([0.2, 2.5, 0.0])
+    t_s = t_w + R @ d
+    sep, joint, sols = [], [], []
+    for _ in range(n):
+        cw = project(R, t_w) + rng.normal(0, NOISE_PX, (4, 2))
+        cs = project(R, t_s) + rng.normal(0, NOISE_PX, (4, 2))
+        w = solve_marker(1, cw, 1.0, K, DIST, prior_normal=R[:, 2])
+        s = solve_marker(2, cs, 1.0, K, DIST, prior_normal=R[:, 2])
+        sep.append(solve_pair_separate(w, s, K, DIST).w_t_s - d)
+        sol = solve_pair_joint(w, s, K, DIST)
+        joint.append(sol.w_t_s - d)
+        sols.append(sol)
+    return np.array(sep), np.array(joint), sols
+
+
+@pytest.mark.parametrize("side_px", [60, 120])
+def test_joint_solve_beats_separate_markers(side_px):
+    sep, joint, _ = pair_errors(side_px, 200, seed=side_px)
+    rms_sep = np.sqrt((sep**2).mean(axis=0))
+    rms_joint = np.sqrt((joint**2).mean(axis=0))
+    # In-plane horizontal (W x) and depth (W z) gain; vertical (W y) no worse.
+    assert rms_joint[0] < 0.85 * rms_sep[0]
+    assert rms_joint[2] < 0.9 * rms_sep[2]
+    assert rms_joint[1] < 1.1 * rms_sep[1]
+
+
+def test_joint_covariance_matches_the_scatter():
+    _, joint, sols = pair_errors(100, 200, seed=3)
+    predicted = np.sqrt(np.mean([np.diag(s.cov_w) for s in sols], axis=0))
+    actual = joint.std(axis=0, ddof=1)
+    ratio = actual / predicted
+    assert np.all(ratio > 0.5) and np.all(ratio < 2.0), ratio
+    assert predicted[2] > 3 * predicted[0]  # depth is far worse than in-plane

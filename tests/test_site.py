@@ -1,0 +1,150 @@
+"""The site file: the documented example parses; every problem is reported with line and field."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from db.site import SiteError, parse_site
+from db.store import import_site, latest_calibration, open_store
+from worker.calibration import Calibration
+
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "site.md"
+
+
+def example_text() -> str:
+    m = re.search(r"```toml\n(.*?)```", DOCS.read_text(), re.S)
+    assert m, "docs/site.md has no ```toml example"
+    return m.group(1)
+
+
+def write_site(tmp_path: Path, text: str, calibrations=("cam1", "cam2", "deck")) -> Path:
+    (tmp_path / "calib").mkdir(exist_ok=True)
+    for cam in calibrations:
+        Calibration(np.diag([1000.0, 1000.0, 1.0]), np.zeros(5), 1920, 1080, 0.3).save(
+            tmp_path / "calib" / f"{cam}.json"
+        )
+    path = tmp_path / "site.toml"
+    path.write_text(text)
+    return path
+
+
+def problems(path: Path) -> list[str]:
+    with pytest.raises(SiteError) as info:
+        parse_site(path)
+    return [str(p) for p in info.value.problems]
+
+
+def test_documented_example_is_valid(tmp_path):
+    site = parse_site(write_site(tmp_path, example_text()))
+    assert [c.name for c in site.cones] == ["A", "B", "C", "D"]
+    assert site.pair("A2").topside_marker == 4
+    assert site.camera("cam1").yaw_deg == -45.0
+    assert site.camera("deck").pose.pitch_deg == 10.0
+    assert site.cone("B").tolerance_m == 0.150
+
+
+def line_of(text: str, needle: str, occurrence: int = 1) -> int:
+    lines = [i for i, line in enumerate(text.splitlines(), 1) if needle in line]
+    return lines[occurrence - 1]
+
+
+def test_duplicate_marker_id_names_both_places(tmp_path):
+    text = example_text().replace("jacket_marker = 3", "jacket_marker = 1")
+    out = problems(write_site(tmp_path, text))
+    first = line_of(text, "jacket_marker = 1", 1)
+    second = line_of(text, "jacket_marker = 1", 2)
+    assert out == [
+        f"{tmp_path}/site.toml:{second}: pair[1].jacket_marker: marker id 1 used twice "
+        f"(also pair[0].jacket_marker, line {first})"
+    ]
+
+
+def test_every_problem_is_listed_at_once(tmp_path):
+    text = (
+        example_text()
+        .replace('cone = "A"\njacket_marker = 3', 'cone = "E"\njacket_marker = 3')
+        .replace('calibration = "calib/cam2.json"\n', "")
+        .replace("marker_size_m = 1.0   # side", "marker_size_m = 0.0   # side")
+        .replace("h_m = 2.5\n\n# A marker", "hieght_m = 2.5\n\n# A marker")
+    )
+    out = problems(write_site(tmp_path, text))
+    joined = "\n".join(out)
+    assert "pair[1].cone: unknown cone 'E' (cones: A, B, C, D)" in joined
+    assert "camera[1].calibration: camera 'cam2' has no calibration" in joined
+    assert "pair[0].marker_size_m: must be > 0, got 0.0" in joined
+    assert "pair[1].hieght_m: unknown field" in joined
+    assert "pair[1].h_m: missing" in joined
+    assert len(out) == 5
+    for line in out:
+        assert re.match(rf"{re.escape(str(tmp_path))}/site.toml:\d+: \S+: .+", line)
+    assert f":{line_of(text, 'hieght_m')}: pair[1].hieght_m" in joined
+
+
+def test_calibration_file_missing_and_unknown_pair(tmp_path):
+    text = example_text().replace('pairs = ["A2"]', 'pairs = ["A3"]')
+    out = problems(write_site(tmp_path, text, calibrations=("cam1", "deck")))
+    assert any("camera[1].calibration: no file" in p and "cam2.json" in p for p in out)
+    assert any("camera[1].pairs: unknown pair 'A3'" in p for p in out)
+
+
+def test_toml_syntax_error_has_its_line(tmp_path):
+    text = example_text().replace('name = "B"', 'name = "B')
+    out = problems(write_site(tmp_path, text))
+    assert len(out) == 1
+    line = line_of(text, 'name = "B')
+    assert out[0].startswith(f"{tmp_path}/site.toml:{line}: toml: syntax")
+
+
+def test_wrong_types_and_unknown_dictionary(tmp_path):
+    text = example_text().replace("h_m = 2.5", 'h_m = "2.5"', 1)
+    text = text.replace("DICT_ARUCO_MIP_36h12", "DICT_NOPE")
+    out = "\n".join(problems(write_site(tmp_path, text)))
+    assert "pair[0].h_m: must be float, got '2.5'" in out
+    assert "site.dictionary: unknown ArUco dictionary 'DICT_NOPE'" in out
+
+
+def test_import_stores_site_and_calibrations(tmp_path):
+    site = parse_site(write_site(tmp_path, example_text()))
+    db = open_store(tmp_path / "t.sqlite")
+    site_id = import_site(db, site)
+    assert db["cones"].count_where("site_id = ?", [site_id]) == 4
+    assert db["marker_pairs"].count_where("site_id = ?", [site_id]) == 2
+    assert db["cameras"].count_where("site_id = ?", [site_id]) == 3
+    assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    calib = latest_calibration(db, "cam1")
+    assert (calib.width_px, calib.height_px) == (1920, 1080)
+
+
+def run_topside(*args: str, env_db: Path | None = None) -> subprocess.CompletedProcess:
+    env = None
+    if env_db is not None:
+        import os
+
+        env = {**os.environ, "TOPSIDE_DB": str(env_db)}
+    return subprocess.run(
+        [sys.executable, "-m", "console.cli", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+
+
+def test_cli_site_check_and_import(tmp_path):
+    good = write_site(tmp_path, example_text())
+    r = run_topside("site", "check", str(good))
+    assert r.returncode == 0 and "OK" in r.stdout
+    db = tmp_path / "env.sqlite"
+    r = run_topside("site", "import", str(good), env_db=db)
+    assert r.returncode == 0, r.stderr
+    assert db.exists()
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    path = write_site(bad, example_text().replace("jacket_marker = 3", "jacket_marker = 1"))
+    r = run_topside("site", "import", str(path), "--db", str(tmp_path / "other.sqlite"))
+    assert r.returncode == 1
+    assert "marker id 1 used twice" in r.stderr and "nothing imported" in r.stderr
