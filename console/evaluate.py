@@ -89,19 +89,25 @@ def axis_stats(
 
 
 def lag_frames(measured: dict[int, float], truth: dict[int, float]) -> int:
-    """The shift k (frames) for which measured(f) best matches truth(f - k); 0 when the truth
-    does not move enough to tell."""
+    """The shift k (frames) for which measured(f) best follows truth(f - k): the k with the least
+    spread of the error, so that a constant bias is not mistaken for a delay. 0 when the truth
+    does not move enough to tell.
+    """
     t_values = np.array(list(truth.values()))
     if t_values.size < 3 or np.ptp(t_values) < 1e-6:
         return 0
-    best_k, best = 0, math.inf
+    spreads: dict[int, float] = {}
     for k in range(-MAX_LAG_FRAMES, MAX_LAG_FRAMES + 1):
-        pairs = [(v, truth[f - k]) for f, v in measured.items() if f - k in truth]
-        if len(pairs) < max(3, len(measured) // 2):
-            continue
-        m = float(np.mean([abs(v - t) for v, t in pairs]))
-        if m < best - 1e-12:
-            best_k, best = k, m
+        e = [v - truth[f - k] for f, v in measured.items() if f - k in truth]
+        if len(e) >= max(3, len(measured) // 2):
+            spreads[k] = float(np.std(e))
+    if not spreads:
+        return 0
+    best_k = min(spreads, key=lambda k: (spreads[k], abs(k)))
+    # Over a stretch of steady motion a shift looks like a bias; claim a lag only when it
+    # explains the error clearly better than no lag.
+    if 0 in spreads and spreads[0] <= 1.05 * spreads[best_k] + 1e-6:
+        return 0
     return best_k
 
 
