@@ -1,0 +1,231 @@
+"""The ground-truth renderer, its scenarios and the bundle it writes (docs/bundle.md)."""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from db.site import parse_site
+from worker.geometry import local_to_vessel, marker_to_local, relative_position
+from worker.sim.bundle import TRUTH_HEADER, build_renderer, frame_count, render_bundle
+from worker.sim.render import false_candidate_bits
+from worker.sim.scenarios import (
+    CAMERA_MODELS,
+    DICTIONARY,
+    PROCEDURE_WAYPOINTS_M,
+    SCENARIOS,
+    marker_centre_m,
+    offset_m,
+    plate_corners_m,
+    scaled_hd,
+)
+
+SMALL = scaled_hd(640, 360)
+
+
+def _detector() -> cv2.aruco.ArucoDetector:
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    return cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_ARUCO_MIP_36h12), params
+    )
+
+
+def _renderer(name: str, camera_id: str, model=SMALL, seed: int = 0):
+    spec = SCENARIOS[name]
+    cam = next(c for c in spec.layout.cameras if c.id == camera_id)
+    return spec, cam, build_renderer(spec.layout, cam, spec.trajectory(), model, seed)
+
+
+@pytest.mark.parametrize(
+    ("name", "camera_id", "model"),
+    [
+        ("c1-p5", "stern-a1", SMALL),
+        ("c1-p6", "stern-b2", SMALL),
+        ("c2-p7", "drone-a", SMALL),
+        ("c2-p5", "drone-d2", CAMERA_MODELS["thesis"]),
+    ],
+)
+def test_rendered_markers_are_detected_at_their_projected_corners(name, camera_id, model):
+    spec, cam, renderer = _renderer(name, camera_id, model)
+    pair = spec.layout.pair(cam.pair)
+    scene_ids = {m.id for m in renderer.markers}
+    detector = _detector()
+    for t_s in (0.0, spec.trajectory().duration_s * 0.45):
+        corners, ids, _ = detector.detectMarkers(renderer.render(t_s))
+        ids = np.empty(0, int) if ids is None else ids.ravel()
+        found = {int(i): c.reshape(4, 2) for i, c in zip(ids, corners, strict=True)}
+        assert {pair.jacket_marker, pair.topside_marker} <= set(found)
+        assert set(found) <= scene_ids
+        expected = renderer.marker_corners_px(t_s)
+        for marker_id, got in found.items():
+            error_px = np.linalg.norm(got - expected[marker_id], axis=1)
+            assert error_px.max() < 0.5, (marker_id, error_px)
+
+
+def test_rendering_is_a_pure_function_of_time_and_seed():
+    _, _, a = _renderer("c2-p6", "drone-d1", seed=7)
+    _, _, b = _renderer("c2-p6", "drone-d1", seed=7)
+    first = a.render(3.2)
+    a.render(9.0)
+    assert np.array_equal(first, a.render(3.2))
+    assert np.array_equal(first, b.render(3.2))
+    assert first.shape == (360, 640, 3) and first.dtype == np.uint8
+    assert not np.array_equal(first, a.render(3.2 + 1 / 30))
+
+
+def test_no_false_candidate_in_the_background_decodes():
+    _, _, renderer = _renderer("c1-p7", "stern-a2", seed=11)
+    dictionary = renderer.dictionary
+    _, ids, rejected = _detector().detectMarkers(renderer.background)
+    assert ids is None or len(ids) == 0
+    assert len(rejected) >= 6  # the false candidates are squares the detector does examine
+    codes_rng = np.random.default_rng(0)
+    for _ in range(20):
+        bits = false_candidate_bits(codes_rng, dictionary)
+        ok, _, _ = dictionary.identify(bits.astype(np.uint8), 1.0)
+        assert not ok
+
+
+@pytest.mark.parametrize("model_name", ["hd", "thesis"])
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_every_pair_stays_in_view_of_its_camera(name, model_name):
+    spec = SCENARIOS[name]
+    model = CAMERA_MODELS[model_name]
+    layout = spec.layout
+    trajectory = spec.trajectory()
+    times_s = np.concatenate(
+        [np.arange(0.0, trajectory.duration_s, 0.25), trajectory.waypoint_times_s()]
+    )
+    offsets_m = trajectory.truth_array(times_s)
+    margin_px = 8.0
+    for cam in layout.cameras:
+        K, dist = model.intrinsics(cam)
+        pair = layout.pair(cam.pair)
+        cone = layout.cone(pair.cone)
+        R_CV = cam.camera_axes.T
+        rvec, _ = cv2.Rodrigues(R_CV)
+        tvec = -R_CV @ cam.position_m
+        for which in ("jacket", "topside"):
+            centres = [
+                marker_centre_m(cone, pair, which) + offset_m(d, cam.mount, which)
+                for d in offsets_m
+            ]
+            corners = np.concatenate([plate_corners_m(c, pair) for c in centres])
+            px, _ = cv2.projectPoints(corners, rvec, tvec, K, dist)
+            px = px.reshape(-1, 2)
+            assert px.min() >= margin_px, (cam.id, which, px.min(axis=0))
+            assert np.all(
+                px.max(axis=0) <= (model.width_px - 1 - margin_px, model.height_px - 1 - margin_px)
+            ), (
+                cam.id,
+                which,
+                px.max(axis=0),
+            )
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_truth_is_what_a_perfect_pair_measures(name):
+    """W_t_S from the true poses, through eqs 3.22 and 5.8, gives truth.csv's offset."""
+    spec = SCENARIOS[name]
+    trajectory = spec.trajectory()
+    for cam in spec.layout.cameras:
+        pair = spec.layout.pair(cam.pair)
+        cone = spec.layout.cone(pair.cone)
+        R_CV = cam.camera_axes.T
+        R_CW = R_CV @ pair.marker_axes
+        for t_s in np.linspace(0.0, trajectory.duration_s, 7):
+            d = trajectory.truth_array(np.array([t_s]))[0]
+            w = marker_centre_m(cone, pair, "jacket") + offset_m(d, cam.mount, "jacket")
+            s = marker_centre_m(cone, pair, "topside") + offset_m(d, cam.mount, "topside")
+            w_t_s = relative_position(
+                R_CW, R_CV @ (w - cam.position_m), R_CV @ (s - cam.position_m)
+            )
+            measured = local_to_vessel(marker_to_local(w_t_s, pair.h_m), cam.yaw_deg)
+            np.testing.assert_allclose(measured, d, atol=1e-9)
+
+
+@pytest.mark.parametrize("procedure", [5, 6, 7])
+def test_truth_visits_the_waypoints_of_table_5_2_in_order(procedure):
+    spec = next(s for s in SCENARIOS.values() if s.procedure == procedure)
+    trajectory = spec.trajectory()
+    waypoints = np.array(PROCEDURE_WAYPOINTS_M[procedure])
+    at_waypoints = trajectory.truth_array(trajectory.waypoint_times_s())
+    np.testing.assert_allclose(at_waypoints[:, :2], waypoints, atol=1e-9)
+    np.testing.assert_allclose(at_waypoints[:, 2], 1.5)
+
+    t_s = np.arange(0.0, trajectory.duration_s + 1e-9, 0.01)
+    xy = trajectory.truth_array(t_s)[:, :2]
+    starts_s = trajectory.waypoint_times_s()
+    for leg, (a, b) in enumerate(itertools.pairwise(waypoints)):
+        on_leg = (t_s >= starts_s[leg]) & (t_s <= starts_s[leg + 1])
+        along = (xy[on_leg] - a) @ (b - a) / np.dot(b - a, b - a)
+        np.testing.assert_allclose(a + np.outer(along, b - a), xy[on_leg], atol=1e-9)
+        assert np.all(np.diff(along) >= 0) and along[0] == 0.0 and along[-1] == pytest.approx(1.0)
+    speed_mps = np.linalg.norm(np.diff(xy, axis=0), axis=1) / 0.01
+    assert speed_mps.max() <= 0.5 + 1e-6
+    assert speed_mps[:50].max() == 0.0 and speed_mps[-50:].max() == 0.0  # the 1 s holds
+    assert np.abs(np.diff(speed_mps)).max() / 0.01 < 0.5 * np.pi / (2 * 4.0) + 0.02  # cosine ramps
+
+
+def test_procedure_5_lasts_its_natural_length_and_speed_shortens_it():
+    spec = SCENARIOS["c2-p5"]
+    assert spec.trajectory().duration_s == pytest.approx(1.0 + 5.0 / 0.5 + 4.0 + 1.0)
+    quick = spec.trajectory(50.0, ramp_s=0.05, hold_s=0.05)
+    assert quick.duration_s < 0.3
+    assert quick.truth(quick.duration_s) == pytest.approx((0.0, 0.0, 1.5))
+    assert frame_count(spec.trajectory(), 30.0) == 16 * 30 + 1
+
+
+def test_unknown_names_are_refused_with_the_known_ones(tmp_path):
+    with pytest.raises(ValueError, match="c2-p5"):
+        render_bundle("c3-p1", tmp_path)
+    with pytest.raises(ValueError, match="thesis"):
+        render_bundle("c2-p5", tmp_path, camera="4k")
+
+
+def test_a_tiny_bundle_has_the_documented_files(tmp_path):
+    calls = []
+    out = render_bundle(
+        "c2-p5",
+        tmp_path / "b",
+        camera="thesis",
+        fps=30.0,
+        duration_s=1 / 30,
+        seed=3,
+        progress=lambda done, total: calls.append((done, total)),
+    )
+    assert calls == [(1, 2), (2, 2)]
+    site = parse_site(out / "site.toml")
+    assert site.dictionary == DICTIONARY
+    assert {c.name for c in site.cones} == {"A", "B", "C", "D"}
+    assert {p.cone for p in site.pairs} == {"A", "D"}
+    meta = json.loads((out / "bundle.json").read_text())
+    assert meta["scenario"] == "c2-p5" and meta["configuration"] == 2 and meta["procedure"] == 5
+    assert meta["frame_count"] == 2 and meta["image_size_px"] == [936, 594]
+    assert meta["software"].startswith("topside ")
+    for cam in site.cameras:
+        assert cam.source == f"file:videos/{cam.id}.avi"
+        assert cam.calibration_path(site).is_file()
+        video = cv2.VideoCapture(str(out / "videos" / f"{cam.id}.avi"))
+        assert video.get(cv2.CAP_PROP_FRAME_COUNT) == 2
+        frames = []
+        while True:
+            ok, frame = video.read()
+            if not ok:
+                break
+            frames.append(frame)
+        video.release()
+        assert len(frames) == 2 and frames[0].shape == (594, 936, 3)
+    with (out / "truth.csv").open() as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == TRUTH_HEADER == ("t_s", "frame", "cone", "dx_m", "dy_m", "dz_m")
+    assert len(rows) == 1 + 2 * 2
+    assert [r[1:3] for r in rows[1:]] == [["0", "A"], ["0", "D"], ["1", "A"], ["1", "D"]]
+    assert float(rows[3][0]) == pytest.approx(1 / 30, abs=1e-6)
+    assert [float(v) for v in rows[1][3:]] == pytest.approx([0.0, -5.0, 1.5])

@@ -1,0 +1,1 @@
+"""Ground-truth simulation: scenarios, a camera renderer and the bundles it writes."""

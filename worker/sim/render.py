@@ -1,0 +1,373 @@
+"""A ground-truth camera: renders ArUco marker plates and flat structure into BGR frames.
+
+The scene is drawn into an ideal pinhole image (same K, padded so the distorted frame's corners
+are covered), then the lens distortion is applied by one remap whose map - for every output
+pixel, where it lands in the ideal image - is computed once per camera. Projected corners are
+exact to the map's 1/32 px, and a 1920x1080 frame takes about 25 ms on one core.
+
+A frame is a pure function of (t_s, seed): rendering the same time twice gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from db.site import dictionary_id
+from worker.calibration import Calibration
+from worker.geometry import marker_object_points
+
+WHITE = 225  # plate white and black, short of saturation so noise stays symmetric
+BLACK = 30
+MAX_VIEW_ANGLE_DEG = 80.0  # plates seen more edge-on than this are not drawn
+NEAR_M = 0.1
+NOISE_PAD_PX = 32
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
+
+
+@dataclass(frozen=True)
+class Pose:
+    position_m: np.ndarray  # (3,) float64, vessel axes
+    R: np.ndarray  # (3, 3) float64: the body's axes as columns in vessel axes (R_VC, R_VM)
+
+
+@dataclass(frozen=True)
+class MarkerSpec:
+    """A square marker plate; size_m is the black square's side, the quiet zone comes on top."""
+
+    id: int
+    size_m: float
+    pose_at: Callable[[float], Pose]  # marker frame: x right, y up, z out of the face
+    quiet_modules: int = 1
+
+
+@dataclass(frozen=True)
+class Panel:
+    """A flat-coloured convex polygon: steel drawn behind the plates mounted on it."""
+
+    vertices_at: Callable[[float], np.ndarray]  # (n, 3) float64, vessel axes
+    bgr: tuple[int, int, int]
+
+
+class CameraRenderer:
+    """One camera looking at markers and panels; see the module docstring for the method.
+
+    `motion` is the hook for drone drift and shake: a pose at t applied on top of `pose`
+    (position added, rotation pre-multiplied). None holds the camera still.
+    """
+
+    def __init__(
+        self,
+        calibration: Calibration,
+        pose: Pose,
+        markers: Sequence[MarkerSpec],
+        *,
+        dictionary: str = "DICT_ARUCO_MIP_36h12",
+        seed: int = 0,
+        panels: Sequence[Panel] = (),
+        noise_sigma: float = 2.0,
+        supersample: int = 2,
+        motion: Callable[[float], Pose] | None = None,
+        clutter: bool = True,
+    ):
+        self.calibration = calibration
+        self.K = np.asarray(calibration.K, dtype=np.float64)
+        self.dist = np.asarray(calibration.dist, dtype=np.float64).reshape(-1)
+        self.size_px = (calibration.width_px, calibration.height_px)
+        self.pose = pose
+        self.markers = tuple(markers)
+        self.panels = tuple(panels)
+        self.motion = motion
+        self.seed = int(seed)
+        self.supersample = int(supersample)
+        self.dictionary = cv2.aruco.getPredefinedDictionary(dictionary_id(dictionary))
+        self._modules = self.dictionary.markerSize + 2  # data modules and the black border
+        self._textures: dict[tuple[int, int, int], np.ndarray] = {}
+        self._maps, self._offset_px, ideal_size = _distortion_maps(self.K, self.dist, self.size_px)
+        self.K_ideal = self.K.copy()
+        self.K_ideal[:2, 2] += self._offset_px
+        rng = np.random.default_rng([self.seed, 1])
+        w, h = ideal_size
+        self.background = (
+            clutter_background(w, h, rng, self.dictionary)
+            if clutter
+            else np.full((h, w, 3), 128, np.uint8)
+        )
+        self._noise = _noise_bank(self.size_px, noise_sigma, np.random.default_rng([self.seed, 2]))
+
+    # ------------------------------------------------------------ geometry
+
+    def camera_pose(self, t_s: float) -> Pose:
+        if self.motion is None:
+            return self.pose
+        d = self.motion(t_s)
+        return Pose(self.pose.position_m + d.position_m, d.R @ self.pose.R)
+
+    def _to_camera(self, points_m: np.ndarray, cam: Pose) -> np.ndarray:
+        return (np.asarray(points_m, dtype=np.float64) - cam.position_m) @ cam.R
+
+    def _facing(self, pose: Pose, cam: Pose) -> bool:
+        to_cam = cam.position_m - pose.position_m
+        cos_limit = math.cos(math.radians(MAX_VIEW_ANGLE_DEG))
+        return float(pose.R[:, 2] @ to_cam) > cos_limit * float(np.linalg.norm(to_cam))
+
+    def marker_corners_px(self, t_s: float) -> dict[int, np.ndarray]:
+        """Black-square corners (4x2, TL TR BR BL) of every marker facing the camera and inside
+        its view, projected with cv2.projectPoints and the lens distortion: the reference a
+        detector should meet."""
+        cam = self.camera_pose(t_s)
+        h, w = self.background.shape[:2]
+        out = {}
+        for m in self.markers:
+            pose = m.pose_at(t_s)
+            corners_m = pose.position_m + marker_object_points(m.size_m) @ pose.R.T
+            uv = self._project_ideal(corners_m, cam)
+            if not self._facing(pose, cam) or uv is None:
+                continue
+            if uv.min() < 0 or np.any(uv.max(axis=0) > (w - 1, h - 1)):
+                continue
+            R_CM = cam.R.T @ pose.R
+            t_CM = cam.R.T @ (pose.position_m - cam.position_m)
+            rvec, _ = cv2.Rodrigues(R_CM)
+            px, _ = cv2.projectPoints(marker_object_points(m.size_m), rvec, t_CM, self.K, self.dist)
+            out[m.id] = px.reshape(4, 2)
+        return out
+
+    # ------------------------------------------------------------ drawing
+
+    def render(self, t_s: float) -> np.ndarray:
+        """The frame at t_s: (H, W, 3) uint8 BGR."""
+        cam = self.camera_pose(t_s)
+        ideal = self.background.copy()
+        polygons = [(p.vertices_at(t_s), p.bgr) for p in self.panels]
+        for vertices, bgr in _far_to_near(polygons, [v.mean(axis=0) for v, _ in polygons], cam):
+            self._draw_panel(ideal, vertices, bgr, cam)
+        plates = [(m, m.pose_at(t_s)) for m in self.markers]
+        plates = [(m, pose) for m, pose in plates if self._facing(pose, cam)]
+        for m, pose in _far_to_near(plates, [pose.position_m for _, pose in plates], cam):
+            self._draw_marker(ideal, m, pose, cam)
+        frame = ideal if self._maps is None else cv2.remap(ideal, *self._maps, cv2.INTER_LINEAR)
+        return self._add_noise(frame, t_s)
+
+    def _project_ideal(self, points_m: np.ndarray, cam: Pose) -> np.ndarray | None:
+        """Pinhole projection into the padded ideal image, (n, 2); None if behind the camera."""
+        p = self._to_camera(points_m, cam)
+        if np.any(p[:, 2] <= NEAR_M):
+            return None
+        uv = p @ self.K_ideal.T
+        return uv[:, :2] / uv[:, 2:3]
+
+    def _draw_panel(self, ideal: np.ndarray, vertices_m: np.ndarray, bgr, cam: Pose) -> None:
+        uv = self._project_ideal(vertices_m, cam)
+        if uv is None:
+            return
+        pts = np.round(np.clip(uv, -1e5, 1e5) * 16).astype(np.int32)
+        cv2.fillConvexPoly(ideal, pts, bgr, lineType=cv2.LINE_AA, shift=4)
+
+    def _draw_marker(self, ideal: np.ndarray, m: MarkerSpec, pose: Pose, cam: Pose) -> None:
+        modules = self._modules + 2 * m.quiet_modules
+        plate_m = m.size_m * modules / self._modules
+        corners = pose.position_m + marker_object_points(plate_m) @ pose.R.T
+        uv = self._project_ideal(corners, cam)
+        if uv is None:
+            return
+        h, w = ideal.shape[:2]
+        x0, y0 = np.floor(uv.min(axis=0)).astype(int) - 2
+        x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 3
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        if x1 <= x0 or y1 <= y0:
+            return
+        ss = self.supersample
+        side_px = float(np.mean(np.linalg.norm(uv - np.roll(uv, 1, axis=0), axis=1)))
+        texels = int(np.clip(math.floor(side_px * ss / modules), 1, 64))
+        texture = self._texture(m, texels)
+        n = texture.shape[0]
+        src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]])
+        dst = ss * (uv - (x0, y0)) + (ss - 1) / 2.0
+        H = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
+        size = (ss * (x1 - x0), ss * (y1 - y0))
+        patch = cv2.warpPerspective(texture, H, size, flags=cv2.INTER_LINEAR, borderValue=0)
+        if ss > 1:
+            patch = cv2.resize(patch, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+        grey, alpha = patch[..., :1].astype(np.float32), patch[..., 1:].astype(np.float32) / 255
+        roi = ideal[y0:y1, x0:x1]
+        roi[:] = np.clip(roi * (1.0 - alpha) + grey + 0.5, 0, 255).astype(np.uint8)
+
+    def _texture(self, m: MarkerSpec, texels: int) -> np.ndarray:
+        """Plate image (n, n, 2) uint8: grey premultiplied by alpha, and alpha."""
+        key = (m.id, texels, m.quiet_modules)
+        if key not in self._textures:
+            side = self._modules * texels
+            img = cv2.aruco.generateImageMarker(self.dictionary, m.id, side, borderBits=1)
+            q = m.quiet_modules * texels
+            img = cv2.copyMakeBorder(img, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
+            grey = np.where(img > 127, WHITE, BLACK).astype(np.uint8)
+            self._textures[key] = np.dstack([grey, np.full_like(grey, 255)])
+        return self._textures[key]
+
+    def _add_noise(self, frame: np.ndarray, t_s: float) -> np.ndarray:
+        if self._noise is None:
+            return frame
+        up, down = self._noise
+        rng = np.random.default_rng([self.seed, 3, round(t_s * 1e6)])
+        oy, ox = rng.integers(0, NOISE_PAD_PX, size=2)
+        h, w = frame.shape[:2]
+        cv2.add(frame, up[oy : oy + h, ox : ox + w], dst=frame)
+        cv2.subtract(frame, down[oy : oy + h, ox : ox + w], dst=frame)
+        return frame
+
+
+def _far_to_near(items: list, centres_m: list[np.ndarray], cam: Pose) -> list:
+    """Painter's order: the farthest first, so nearer things cover it."""
+    distances = [float(np.linalg.norm(c - cam.position_m)) for c in centres_m]
+    return [item for _, item in sorted(zip(distances, items, strict=True), key=lambda p: -p[0])]
+
+
+def _distortion_maps(
+    K: np.ndarray, dist: np.ndarray, size_px: tuple[int, int]
+) -> tuple[tuple[np.ndarray, np.ndarray] | None, np.ndarray, tuple[int, int]]:
+    """For each output pixel, its place in the ideal image: fixed-point maps for cv2.remap,
+    the ideal image's offset (2,) and its size (w, h). No maps when there is no distortion."""
+    w, h = size_px
+    if not np.any(dist):
+        return None, np.zeros(2), (w, h)
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+    ideal = cv2.undistortPoints(pts, K, dist, P=K, criteria=UNDISTORT_CRITERIA).reshape(h, w, 2)
+    low = np.floor(ideal.reshape(-1, 2).min(axis=0)) - 2
+    high = np.ceil(ideal.reshape(-1, 2).max(axis=0)) + 2
+    offset = -np.minimum(low, 0.0)
+    size = (int(max(high[0], w - 1) + offset[0]) + 1, int(max(high[1], h - 1) + offset[1]) + 1)
+    shifted = (ideal + offset).astype(np.float32)
+    maps = cv2.convertMaps(shifted[..., 0], shifted[..., 1], cv2.CV_16SC2)
+    return maps, offset, size
+
+
+def _noise_bank(
+    size_px: tuple[int, int], sigma: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Gaussian noise as two saturating uint8 layers (added, subtracted), padded so each frame
+    can take a different window of it."""
+    if sigma <= 0:
+        return None
+    w, h = size_px
+    n = np.round(rng.normal(0.0, sigma, (h + NOISE_PAD_PX, w + NOISE_PAD_PX, 3)))
+    n = np.clip(n, -4 * sigma, 4 * sigma)
+    return np.maximum(n, 0).astype(np.uint8), np.maximum(-n, 0).astype(np.uint8)
+
+
+# ---------------------------------------------------------------- background
+
+
+def dictionary_codes(dictionary: cv2.aruco.Dictionary) -> np.ndarray:
+    """All codes in all four rotations: (n_ids * 4, bits * bits) uint8."""
+    size = dictionary.markerSize
+    out = []
+    for i in range(dictionary.bytesList.shape[0]):
+        bits = cv2.aruco.Dictionary_getBitsFromByteList(dictionary.bytesList[i : i + 1], size)
+        out.extend(np.rot90(bits, k).reshape(-1) for k in range(4))
+    return np.array(out, dtype=np.uint8)
+
+
+def false_candidate_bits(
+    rng: np.random.Generator, dictionary: cv2.aruco.Dictionary, min_distance: int | None = None
+) -> np.ndarray:
+    """A random bits x bits pattern far (Hamming) from every code and rotation in the
+    dictionary, so no error correction can read it as a marker."""
+    codes = _codes_cached(dictionary)
+    size = dictionary.markerSize
+    limit = 2 * dictionary.maxCorrectionBits if min_distance is None else min_distance
+    while True:
+        bits = rng.integers(0, 2, size * size, dtype=np.uint8)
+        if np.count_nonzero(codes != bits, axis=1).min() >= limit:
+            return bits.reshape(size, size)
+
+
+_CODES: dict[int, np.ndarray] = {}
+
+
+def _codes_cached(dictionary: cv2.aruco.Dictionary) -> np.ndarray:
+    key = hash(dictionary.bytesList.tobytes())
+    if key not in _CODES:
+        _CODES[key] = dictionary_codes(dictionary)
+    return _CODES[key]
+
+
+def clutter_background(
+    w: int, h: int, rng: np.random.Generator, dictionary: cv2.aruco.Dictionary, n_false: int = 6
+) -> np.ndarray:
+    """Sky, sea and steel with dark structure, lines, text and square false candidates that do
+    not decode: (h, w, 3) uint8. Made once per camera."""
+    horizon = int(h * rng.uniform(0.2, 0.45))
+    rows = np.arange(h, dtype=np.float32)[:, None]
+    sky = np.array([205, 185, 165], np.float32) + (rows / max(horizon, 1))[..., None] * 20
+    sea = np.array([95, 75, 45], np.float32) - ((rows - horizon) / h)[..., None] * 45
+    img = np.where((rows < horizon)[..., None], sky, sea).repeat(w, axis=1)
+    img = np.clip(img + rng.normal(0, 1.0, (1, w, 1)), 0, 255).astype(np.uint8)
+    for _ in range(int(rng.integers(40, 80))):
+        y = int(rng.integers(horizon, h))
+        x = int(rng.integers(0, w))
+        length = int(rng.integers(w // 40, w // 8))
+        cv2.line(img, (x, y), (x + length, y), (110, 95, 70), 1, cv2.LINE_AA)
+    scale = max(w, h) / 1920
+    for _ in range(int(rng.integers(8, 14))):
+        x, y = int(rng.integers(-w // 10, w)), int(rng.integers(-h // 10, h))
+        rw, rh = (int(v * scale) for v in rng.integers(20, 420, size=2))
+        shade = int(rng.integers(35, 120))
+        cv2.rectangle(img, (x, y), (x + rw, y + rh), (shade, shade + 5, shade + 10), -1)
+    for _ in range(int(rng.integers(10, 20))):
+        p0 = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        p1 = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        thickness = max(1, int(rng.integers(2, 14) * scale))
+        shade = int(rng.integers(25, 90))
+        cv2.line(img, p0, p1, (shade, shade, shade + 5), thickness, cv2.LINE_AA)
+    for _ in range(int(rng.integers(6, 12))):
+        text = "".join(rng.choice(list("ABCDEFGHJKLMNPRSTUVWXYZ0123456789- "), 8))
+        org = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        tone = (230, 230, 230) if rng.random() < 0.5 else (30, 30, 30)
+        cv2.putText(
+            img,
+            text,
+            org,
+            cv2.FONT_HERSHEY_SIMPLEX,
+            float(rng.uniform(0.4, 1.6)) * scale,
+            tone,
+            max(1, int(2 * scale)),
+            cv2.LINE_AA,
+        )
+    img = cv2.GaussianBlur(img, (0, 0), 0.7)
+    for _ in range(n_false):
+        _draw_false_candidate(img, rng, dictionary, scale)
+    return img
+
+
+def _draw_false_candidate(
+    img: np.ndarray, rng: np.random.Generator, dictionary: cv2.aruco.Dictionary, scale: float
+) -> None:
+    bits = false_candidate_bits(rng, dictionary)
+    cells = bits.shape[0] + 2
+    tile = np.zeros((cells + 2, cells + 2), np.uint8)
+    tile[:] = 255
+    tile[1:-1, 1:-1] = 0
+    tile[2:-2, 2:-2] = bits * 255
+    texels = 16
+    tile = cv2.resize(tile, None, fx=texels, fy=texels, interpolation=cv2.INTER_NEAREST)
+    tile = np.where(tile > 127, WHITE, BLACK).astype(np.uint8)
+    h, w = img.shape[:2]
+    side = float(rng.uniform(50, 140) * scale)
+    centre = rng.uniform([side, side], [w - side, h - side])
+    angle = rng.uniform(0, 2 * math.pi)
+    square = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * side / 2
+    rot = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    dst = square @ rot.T + centre + rng.normal(0, side * 0.04, (4, 2))
+    n = tile.shape[0]
+    src = np.array([[0, 0], [n, 0], [n, n], [0, n]], np.float32) - 0.5
+    H = cv2.getPerspectiveTransform(src, dst.astype(np.float32))
+    rgba = np.dstack([tile, np.full_like(tile, 255)])
+    patch = cv2.warpPerspective(rgba, H, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)
+    alpha = patch[..., 1:].astype(np.float32) / 255
+    img[:] = np.clip(img * (1 - alpha) + patch[..., :1], 0, 255).astype(np.uint8)
