@@ -213,3 +213,37 @@ def test_no_usable_view_raises_naming_what_was_tried(real_data: Path, tmp_path: 
         calibrate_chessboard([no_board, notes])
     with pytest.raises(ValueError, match="no calibration images"):
         calibrate_chessboard([])
+
+
+def test_cli_calibrate_prints_stores_and_writes(real_data, tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from db.store import latest_calibration, open_store
+
+    images = sorted((real_data / "chessboard").glob("left*.jpg"))
+    db = tmp_path / "store.sqlite"
+    cmd = [sys.executable, "-m", "console.cli", "calibrate", "--camera", "cam1"]
+    cmd += [
+        *map(str, images),
+        "--fix-aspect-ratio",
+        "--db",
+        str(db),
+        "--out",
+        str(tmp_path / "c.json"),
+    ]
+    text = subprocess.run(cmd, capture_output=True, text=True)
+    assert text.returncode == 0, text.stderr
+    assert "RMS=0.40" in text.stdout and "left02.jpg" in text.stdout
+    data = json.loads(subprocess.run([*cmd, "--json"], capture_output=True, text=True).stdout)
+    assert data["image_size_px"] == [640, 480]
+    assert len(data["used"]) == 13 and data["missing_board"] == []
+    stored = latest_calibration(open_store(db), "cam1")
+    assert stored.K[0, 0] == pytest.approx(data["K"][0][0])
+    assert (tmp_path / "c.json").is_file()
+    bad = subprocess.run(
+        [*cmd[:6], str(tmp_path / "c.json"), "--db", str(db)], capture_output=True, text=True
+    )
+    assert bad.returncode == 2
+    assert bad.stderr.count("\n") == 1 and "c.json" in bad.stderr

@@ -1,0 +1,65 @@
+"""Single-marker mode (thesis appendix F.2): a marker's position in vessel axes from one fixed
+camera whose pose is given in the site file, on rendered frames."""
+
+from pathlib import Path
+
+import numpy as np
+
+from db.site import Camera, CameraPose, Cone, Single, Site
+from worker.calibration import Calibration
+from worker.geometry import camera_rotation
+from worker.measure import CameraMeasurer
+from worker.sim.render import CameraRenderer, MarkerSpec, Pose
+
+K = np.array([[900.0, 0.0, 320.0], [0.0, 900.0, 240.0], [0.0, 0.0, 1.0]])
+DIST = np.array([-0.05, 0.01, 0.0, 0.0, 0.0])
+POSE = CameraPose(x_m=2.0, y_m=-12.0, z_m=4.0, yaw_deg=10.0, pitch_deg=8.0)
+
+
+def hanging_marker(t_s: float) -> Pose:
+    """A marker 10 m in front of the camera swinging 0.4 m to and fro across its view, facing
+    back towards the camera."""
+    R_VC = camera_rotation(POSE.yaw_deg)
+    position = (
+        np.array([POSE.x_m, POSE.y_m, 2.6]) + 10.0 * R_VC[:, 2] + 0.4 * np.sin(t_s) * R_VC[:, 0]
+    )
+    # Marker frame: x right (camera right), y up, z towards the camera.
+    R_VM = np.column_stack([R_VC[:, 0], [0.0, 0.0, 1.0], -R_VC[:, 2]])
+    return Pose(position, R_VM)
+
+
+def test_single_marker_position_in_vessel_axes():
+    calib = Calibration(K, DIST, 640, 480)
+    site = Site(
+        name="free decay",
+        dictionary="DICT_ARUCO_MIP_36h12",
+        path=Path("site.toml"),
+        cones=(Cone("A", 0, 0, 0, 1.2, 0.4, 1.0),),
+        pairs=(),
+        cameras=(
+            Camera("deck", "file:x.avi", "c.json", (), POSE.yaw_deg, ("x", "z"), ("model",), POSE),
+        ),
+        singles=(Single("model", 7, 0.5),),
+    )
+    R_VC = camera_rotation(POSE.yaw_deg, POSE.pitch_deg, POSE.roll_deg)
+    renderer = CameraRenderer(
+        calib,
+        Pose(np.array([POSE.x_m, POSE.y_m, POSE.z_m]), R_VC),
+        [MarkerSpec(7, 0.5, hanging_marker)],
+    )
+    measurer = CameraMeasurer(site, site.cameras[0], calib)
+    errors = []
+    for frame, t_s in enumerate(np.linspace(0.0, 6.0, 25)):
+        result = measurer.measure(renderer.render(float(t_s)), float(t_s), frame)
+        assert [s.single for s in result.singles] == ["model"]
+        errors.append(result.singles[0].position_m - hanging_marker(float(t_s)).position_m)
+    errors = np.array(errors)
+    # Depth (mostly vessel y here) is the poor axis of one camera; across it, millimetres. The
+    # 0.5 m marker is 45 px wide: SUBPIX corners sit ~0.15 px inside the true ones, so the range
+    # reads about 0.5 % long (~5 cm at 10 m).
+    view = R_VC[:, 2]
+    along = errors @ view
+    across = errors - np.outer(along, view)
+    assert np.abs(across).max() < 0.01
+    assert np.abs(along).max() < 0.15
+    assert abs(along.mean()) < 0.08
