@@ -14,8 +14,8 @@ from pathlib import Path
 from db.store import DB_ENV, DEFAULT_DB
 
 EPILOG = f"""
-The store: every command that reads or writes it takes --db PATH, else ${DB_ENV}, else
-./{DEFAULT_DB}. Commands that print figures take --json for scripts.
+The store: the commands that read or write it (site import, calibrate) take --db PATH, else
+${DB_ENV}, else ./{DEFAULT_DB}. Commands that print figures take --json for scripts.
 Vessel axes throughout: x to port, y astern, z up; offsets in metres.
 """
 
@@ -123,7 +123,7 @@ def _grid(text: str, what: str) -> tuple[int, int]:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from db.store import open_store, store_calibration
+    from db.store import db_path, open_store, store_calibration
     from worker.calibrate import calibrate_charuco, calibrate_chessboard
 
     paths = [str(p) for p in args.images]
@@ -174,7 +174,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if report.unreadable:
         lines.append("unreadable: " + ", ".join(report.unreadable))
     lines += [f"warning: {w}" for w in report.warnings]
-    lines.append(f"stored in {args.db or 'the store'}" + (f" and {args.out}" if args.out else ""))
+    lines.append(f"stored in {db_path(args.db)}" + (f" and {args.out}" if args.out else ""))
     _emit(args, data, "\n".join(lines))
     return 0
 
@@ -292,14 +292,18 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument(
-        "--db", metavar="PATH", help=f"the SQLite store (default ${DB_ENV} or ./{DEFAULT_DB})"
-    )
     common.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    store = argparse.ArgumentParser(add_help=False)
+    store.add_argument(
+        "--db", metavar="PATH", help=f"the SQLite store (default ${DB_ENV}, else ./{DEFAULT_DB})"
+    )
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    def add(name: str, func: Callable, help_: str, description: str) -> argparse.ArgumentParser:
-        sp = sub.add_parser(name, parents=[common], help=help_, description=description)
+    def add(
+        name: str, func: Callable, help_: str, description: str, uses_store: bool = False
+    ) -> argparse.ArgumentParser:
+        parents = [common, store] if uses_store else [common]
+        sp = sub.add_parser(name, parents=parents, help=help_, description=description)
         sp.set_defaults(func=func)
         return sp
 
@@ -307,11 +311,21 @@ def build_parser() -> argparse.ArgumentParser:
         "site", help="check or import a site file", description="Site files (docs/site.md)."
     )
     site_sub = site.add_subparsers(dest="site_command", metavar="ACTION", required=True)
-    for name, func, text in (
-        ("check", cmd_site_check, "validate a site file and list every problem with its line"),
-        ("import", cmd_site_import, "validate a site file and store it (with its calibrations)"),
+    for name, func, text, parents in (
+        (
+            "check",
+            cmd_site_check,
+            "validate a site file; list every problem with its line",
+            [common],
+        ),
+        (
+            "import",
+            cmd_site_import,
+            "validate a site file and store it with its calibrations",
+            [common, store],
+        ),
     ):
-        sp = site_sub.add_parser(name, parents=[common], help=text, description=text + ".")
+        sp = site_sub.add_parser(name, parents=parents, help=text, description=text + ".")
         sp.add_argument("file", type=Path, help="the site TOML file")
         sp.set_defaults(func=func)
 
@@ -322,6 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
         "Calibrate a camera from 10 or more images of a chessboard (default) or a ChArUco board. "
         "Prints K, distortion, RMS and per-image error, names images with no board, warns when "
         "RMS exceeds 1 px or the views cover too little of the image, and stores the result.",
+        uses_store=True,
     )
     cal.add_argument(
         "--camera", required=True, metavar="ID", help="camera id (as in the site file)"
@@ -401,7 +416,12 @@ def build_parser() -> argparse.ArgumentParser:
         "measurement path and print the accuracy table.",
     )
     demo.add_argument("--scenario", default="c2-p5", help="scenario (default c2-p5)")
-    demo.add_argument("--camera", choices=("hd", "thesis"), default="thesis")
+    demo.add_argument(
+        "--camera",
+        choices=("hd", "thesis"),
+        default="thesis",
+        help="camera model: the thesis 936x594 camera (default) or 1920x1080",
+    )
     demo.add_argument("--duration", type=float, default=8.0, help="seconds to render (default 8)")
     demo.add_argument("--out", type=Path, help="working folder (default: a new temporary one)")
 
