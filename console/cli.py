@@ -219,6 +219,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 Path(args.bundle),
                 Path(args.out),
                 method=args.method,
+                corners=args.corners,
                 cameras=args.camera,
                 progress=bar,
             )
@@ -396,6 +397,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument(
         "--camera", action="append", metavar="ID", help="only this camera (repeatable)"
+    )
+    rep.add_argument(
+        "--corners",
+        choices=("edges", "subpix"),
+        default="edges",
+        help="edges: corners from the four fitted marker edges (default); subpix: ArUco's own",
     )
 
     ev = add(

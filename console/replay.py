@@ -59,6 +59,7 @@ def replay(
     out: Path,
     *,
     method: str = "joint",
+    corners: str = "edges",
     cameras: list[str] | None = None,
     progress: Callable[[str, int, int], None] | None = None,
 ) -> int:
@@ -87,7 +88,7 @@ def replay(
         writer = csv.DictWriter(fh, fieldnames=OFFSET_COLUMNS)
         writer.writeheader()
         for cam, calib, source, total in plan:
-            measurer = CameraMeasurer(site, cam, calib, method=method)
+            measurer = CameraMeasurer(site, cam, calib, method=method, corners=corners)
             try:
                 for index, t_s, image in source.frames():
                     result = measurer.measure(image, t_s, index)

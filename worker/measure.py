@@ -10,7 +10,8 @@ import numpy as np
 
 from db.site import Camera, Site
 from worker.calibration import Calibration
-from worker.detect import Detection, detect, make_detector
+from worker.detect import Detection, detect, make_detector, to_gray
+from worker.edges import refine_corners
 from worker.geometry import (
     MARKER_TO_LOCAL,
     camera_rotation,
@@ -21,6 +22,7 @@ from worker.geometry import (
 from worker.pose import MarkerPose, solve_marker, solve_pair_joint, solve_pair_separate
 
 METHODS = ("joint", "marker")
+CORNERS = ("edges", "subpix")
 # A confident normal is trusted as the prior for this many frames.
 PRIOR_FRAMES = 30
 
@@ -75,9 +77,19 @@ class FrameResult:
 class CameraMeasurer:
     """Holds one camera's site entry, calibration, detector and pose priors between frames."""
 
-    def __init__(self, site: Site, camera: Camera, calibration: Calibration, method: str = "joint"):
+    def __init__(
+        self,
+        site: Site,
+        camera: Camera,
+        calibration: Calibration,
+        method: str = "joint",
+        corners: str = "edges",
+    ):
         if method not in METHODS:
             raise ValueError(f"unknown method '{method}' (methods: {', '.join(METHODS)})")
+        if corners not in CORNERS:
+            raise ValueError(f"unknown corner method '{corners}' (known: {', '.join(CORNERS)})")
+        self.corners = corners
         self.site = site
         self.camera = camera
         self.calibration = calibration
@@ -109,7 +121,16 @@ class CameraMeasurer:
 
     def measure(self, image: np.ndarray, t_s: float, frame: int) -> FrameResult:
         self.calibration.check_frame(image, where=f"camera {self.camera.id} frame {frame}")
-        detections = detect(self.detector, image)
+        gray = to_gray(image, where=f"camera {self.camera.id} frame {frame}")
+        detections = detect(self.detector, gray)
+        if self.corners == "edges":
+            K, dist = self.calibration.K, self.calibration.dist
+            detections = [
+                Detection(d.marker_id, refine_corners(gray, d.corners_px, K, dist))
+                if d.marker_id in self.expected_ids
+                else d
+                for d in detections
+            ]
         by_id: dict[int, list[Detection]] = {}
         for d in detections:
             by_id.setdefault(d.marker_id, []).append(d)

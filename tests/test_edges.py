@@ -1,0 +1,72 @@
+"""Corners from fitted marker edges: unbiased on rendered frames, sound on real photographs."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from worker.detect import detect, make_detector, read_image, to_gray
+from worker.edges import refine_corners
+from worker.sim.bundle import build_renderer
+from worker.sim.scenarios import SCENARIOS, scaled_hd
+
+
+def radial_and_abs(found: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per corner: error along the direction out of the marker (px, + outward), and |error|."""
+    centre = true.mean(axis=0)
+    out = (true - centre) / np.linalg.norm(true - centre, axis=1, keepdims=True)
+    diff = found - true
+    return (diff * out).sum(axis=1), np.linalg.norm(diff, axis=1)
+
+
+@pytest.mark.parametrize("blur_sigma_px", [0.0, 1.2])
+def test_edge_corners_remove_the_subpix_inward_bias(blur_sigma_px):
+    model = scaled_hd(960, 540)
+    spec = SCENARIOS["c1-p6"]
+    cam = next(c for c in spec.layout.cameras if c.id == "stern-a1")
+    renderer = build_renderer(spec.layout, cam, spec.trajectory(), model, seed=4)
+    K, dist = model.intrinsics(cam)
+    detector = make_detector(refine="subpix")
+    sub_r, sub_a, edge_r, edge_a = [], [], [], []
+    for t_s in np.linspace(0.0, 12.0, 6):
+        image = renderer.render(float(t_s))
+        if blur_sigma_px:
+            image = cv2.GaussianBlur(image, (0, 0), blur_sigma_px)
+        gray = to_gray(image)
+        expected = renderer.marker_corners_px(float(t_s))
+        for d in detect(detector, gray):
+            true = expected[d.marker_id]
+            r, a = radial_and_abs(d.corners_px, true)
+            sub_r += list(r)
+            sub_a += list(a)
+            r, a = radial_and_abs(refine_corners(gray, d.corners_px, K, dist), true)
+            edge_r += list(r)
+            edge_a += list(a)
+    assert len(edge_a) >= 6 * 2 * 4
+    assert np.mean(sub_r) < -0.08  # SUBPIX corners sit inside the marker
+    assert abs(np.mean(edge_r)) < 0.03
+    assert np.mean(edge_a) < 0.5 * np.mean(sub_a)
+
+
+def test_edge_corners_on_the_real_photograph_stay_within_opencv_tolerance(real_data):
+    gold = json.loads((real_data / "aruco" / "expected_singlemarkersoriginal.json").read_text())
+    fs = cv2.FileStorage(str(real_data / "aruco" / "tutorial_camera_params.yml"), 0)
+    K, dist = fs.getNode("camera_matrix").mat(), fs.getNode("distortion_coefficients").mat()
+    fs.release()
+    gray = to_gray(read_image(real_data / "aruco" / gold["image"]))
+    found = detect(make_detector("DICT_6X6_250", refine="subpix"), gray)
+    assert len(found) == gold["expected_count"]
+    gold_corners = {
+        i: np.array(c, float) for i, c in zip(gold["ids"], gold["corners"], strict=True)
+    }
+    for d in found:
+        refined = refine_corners(gray, d.corners_px, K, dist.reshape(-1))
+        assert np.abs(refined - gold_corners[d.marker_id]).max() <= gold["tolerance_px"] + 0.5
+
+
+def test_edge_refinement_falls_back_when_there_is_no_edge():
+    flat = np.full((200, 200), 128, np.uint8)
+    corners = np.array([[50.0, 50.0], [150.0, 50.0], [150.0, 150.0], [50.0, 150.0]])
+    K = np.array([[300.0, 0, 100], [0, 300.0, 100], [0, 0, 1]])
+    assert np.array_equal(refine_corners(flat, corners, K, np.zeros(5)), corners)
