@@ -9,6 +9,7 @@ which takes the orientation from points metres apart instead of one marker's wid
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -22,8 +23,15 @@ from worker.geometry import marker_object_points, relative_position
 # 0.3 px at 0.3 px corner noise).
 RATIO_CLEAR = 2.0
 CLEAR_MARGIN_PX = 0.5
-# Assumed corner noise (px, 1 sigma) when turning the pose Jacobian into a covariance.
-CORNER_SIGMA_PX = 0.25
+# Corner noise (px, 1 sigma) for turning a pose Jacobian into a covariance: estimated from the
+# fit's own residuals, never below this floor (a clean frame must not claim perfection).
+CORNER_SIGMA_FLOOR_PX = 0.05
+
+
+def corner_sigma_px(rms_px: float, n_residuals: int, n_params: int) -> float:
+    """Unbiased corner noise from an RMS reprojection error, floored at CORNER_SIGMA_FLOOR_PX."""
+    dof = max(n_residuals - n_params, 1)
+    return max(CORNER_SIGMA_FLOOR_PX, rms_px * math.sqrt(n_residuals / dof))
 
 
 @dataclass(frozen=True)
@@ -133,11 +141,11 @@ def _project(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K, dist):
     return img.reshape(-1), jac[:, :6]
 
 
-def _marker_cov(obj: np.ndarray, cand: Candidate, K, dist) -> np.ndarray:
+def _marker_cov(obj: np.ndarray, cand: Candidate, K, dist, sigma_px: float) -> np.ndarray:
     """6x6 covariance of (rvec, tvec) of one marker from its four corners."""
     rvec = cv2.Rodrigues(cand.R)[0]
     _, J = _project(obj, rvec, cand.t, K, dist)
-    return CORNER_SIGMA_PX**2 * np.linalg.pinv(J.T @ J)
+    return sigma_px**2 * np.linalg.pinv(J.T @ J)
 
 
 def solve_pair_separate(
@@ -147,9 +155,11 @@ def solve_pair_separate(
     w, s = jacket.pose, topside.pose
     w_t_s = relative_position(w.R, w.t, s.t)
     obj_w, obj_s = marker_object_points(jacket.size_m), marker_object_points(topside.size_m)
+    rms_px = float(np.sqrt(np.mean(np.square([w.reproj_px, s.reproj_px]))))
+    sigma_px = corner_sigma_px(rms_px, 16, 12)
     cov = np.zeros((12, 12))
-    cov[:6, :6] = _marker_cov(obj_w, w, K, dist)
-    cov[6:, 6:] = _marker_cov(obj_s, s, K, dist)
+    cov[:6, :6] = _marker_cov(obj_w, w, K, dist, sigma_px)
+    cov[6:, 6:] = _marker_cov(obj_s, s, K, dist, sigma_px)
     rw, rs = cv2.Rodrigues(w.R)[0].reshape(3), cv2.Rodrigues(s.R)[0].reshape(3)
     x0 = np.concatenate([rw, w.t, rs, s.t])
 
@@ -161,8 +171,7 @@ def solve_pair_separate(
         dx = np.zeros(12)
         dx[i] = 1e-6
         G[:, i] = (offset(x0 + dx) - offset(x0 - dx)) / 2e-6
-    errs = [jacket.pose.reproj_px, topside.pose.reproj_px]
-    return PairSolution(w_t_s, G @ cov @ G.T, float(np.sqrt(np.mean(np.square(errs)))), w.R, w.t)
+    return PairSolution(w_t_s, G @ cov @ G.T, rms_px, w.R, w.t)
 
 
 def solve_pair_joint(
@@ -217,12 +226,13 @@ def solve_pair_joint(
                 lam *= 10
         if cost < best_cost:
             best_x, best_cost, best_J = x, cost, J
-    cov = CORNER_SIGMA_PX**2 * np.linalg.pinv(best_J.T @ best_J)
+    rms_px = float(np.sqrt(best_cost / 16))
+    cov = corner_sigma_px(rms_px, 16, 9) ** 2 * np.linalg.pinv(best_J.T @ best_J)
     R_CW = cv2.Rodrigues(best_x[:3])[0]
     return PairSolution(
         best_x[6:9].copy(),
         cov[6:9, 6:9],
-        float(np.sqrt(best_cost / 16)),
+        rms_px,
         R_CW,
         best_x[3:6].copy(),
     )
