@@ -224,18 +224,20 @@ def evaluate(offsets_path: Path, truth_path: Path) -> Evaluation:
 
 
 def format_table(ev: Evaluation) -> str:
-    head = f"{'group':<22}{'axis':<7}{'n':>6}{'MAE':>8}{'MAX':>8}{'sigma':>8}{'mu':>8}"
-    head += f"{'p95':>8}{'avail%':>8}{'lag':>5}"
-    lines = ["errors in metres; x', z' are a camera's in-plane axes, depth its optical axis", head]
-    for title, stats in (
-        ("per camera (pair frame)", ev.per_camera),
-        ("per cone, fused (vessel axes)", ev.per_cone),
-    ):
+    """The evaluation as a table that fits 80 columns."""
+    head = f"{'group':<20}{'axis':<6}{'n':>6}{'MAE':>7}{'MAX':>7}{'sigma':>7}{'mu':>7}"
+    head += f"{'p95':>7}{'avail%':>7}{'lag':>4}"
+    lines = ["errors in metres; x', z': a camera's in-plane axes; depth: its optical axis", head]
+    sections = (
+        ("per camera, in its pair frame", ev.per_camera),
+        ("per cone, cameras fused, vessel axes", ev.per_cone),
+    )
+    for title, stats in sections:
         lines.append(f"-- {title}")
         for s in stats:
             lines.append(
-                f"{s.group:<22}{s.axis:<7}{s.n:>6}{s.mae_m:>8.3f}{s.max_m:>8.3f}{s.sigma_m:>8.3f}"
-                f"{s.mu_m:>8.3f}{s.p95_m:>8.3f}{s.avail_pct:>8.1f}{s.lag_frames:>5}"
+                f"{s.group:<20}{s.axis:<6}{s.n:>6}{s.mae_m:>7.3f}{s.max_m:>7.3f}{s.sigma_m:>7.3f}"
+                f"{s.mu_m:>7.3f}{s.p95_m:>7.3f}{s.avail_pct:>7.1f}{s.lag_frames:>4}"
             )
     lines.append(
         f"overall MAE={ev.overall_mae_m:.3f} m MAX={ev.overall_max_m:.3f} m "
