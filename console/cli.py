@@ -209,7 +209,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from console.replay import ReplayError, replay
+    from console.replay import ReplayError, replay, singles_path
     from db.site import SiteError
 
     t0 = time.perf_counter()
@@ -226,11 +226,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except (ReplayError, SiteError, KeyError) as exc:
         raise UserError(str(exc).strip("'\"")) from None
     dt = time.perf_counter() - t0
-    _emit(
-        args,
-        {"rows": rows, "out": args.out, "seconds": dt},
-        f"{rows} pair measurements written to {args.out} in {dt:.1f} s",
-    )
+    singles = singles_path(Path(args.out))
+    text = f"{rows} pair measurements written to {args.out} in {dt:.1f} s"
+    if singles.exists():
+        text += f"; single markers in {singles}"
+    _emit(args, {"rows": rows, "out": args.out, "seconds": dt}, text)
     return 0
 
 

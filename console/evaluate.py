@@ -38,6 +38,8 @@ OFFSET_COLUMNS = (
     "yaw_deg",
     "jacket_px",
     "topside_px",
+    "jacket_area_px2",
+    "topside_area_px2",
     "reproj_px",
     "solution",
     "method",

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import csv
 from collections.abc import Callable
+from contextlib import ExitStack
 from pathlib import Path
 
 from console.evaluate import OFFSET_COLUMNS
 from db.site import Site, parse_site
 from worker.calibration import Calibration, CalibrationError
-from worker.measure import CameraMeasurer, PairMeasurement
+from worker.measure import CameraMeasurer, PairMeasurement, SingleMeasurement
 from worker.sources import SourceError, open_source
 
 
@@ -41,10 +42,35 @@ def measurement_row(m: PairMeasurement, yaw_deg: float) -> dict:
         "yaw_deg": yaw_deg,
         "jacket_px": f"{m.jacket_px:.1f}",
         "topside_px": f"{m.topside_px:.1f}",
+        "jacket_area_px2": f"{m.jacket_area_px2:.0f}",
+        "topside_area_px2": f"{m.topside_area_px2:.0f}",
         "reproj_px": f"{m.reproj_px:.3f}",
         "solution": m.solution,
         "method": m.method,
     }
+
+
+SINGLE_COLUMNS = ("t_s", "frame", "single", "camera", "x_m", "y_m", "z_m", "side_px", "reproj_px")
+
+
+def single_row(m: SingleMeasurement) -> dict:
+    x, y, z = m.position_m
+    return {
+        "t_s": f"{m.t_s:.6f}",
+        "frame": m.frame,
+        "single": m.single,
+        "camera": m.camera,
+        "x_m": f"{x:.6f}",
+        "y_m": f"{y:.6f}",
+        "z_m": f"{z:.6f}",
+        "side_px": f"{m.side_px:.1f}",
+        "reproj_px": f"{m.reproj_px:.3f}",
+    }
+
+
+def singles_path(out: Path) -> Path:
+    """Where replay writes single-marker positions: beside the offsets, '-singles' added."""
+    return out.with_name(f"{out.stem}-singles{out.suffix or '.csv'}")
 
 
 def load_bundle_site(bundle: Path) -> Site:
@@ -63,7 +89,10 @@ def replay(
     cameras: list[str] | None = None,
     progress: Callable[[str, int, int], None] | None = None,
 ) -> int:
-    """Writes one row per frame and pair seen; returns the number of rows."""
+    """Writes one row per frame and pair seen; returns the number of rows.
+
+    Single markers (thesis F.2), when the site has any, go to singles_path(out).
+    """
     site = load_bundle_site(Path(bundle))
     chosen = [site.camera(c) for c in cameras] if cameras else list(site.cameras)
     plan = []
@@ -84,9 +113,14 @@ def replay(
 
     rows = 0
     out.parent.mkdir(parents=True, exist_ok=True)
-    with out.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=OFFSET_COLUMNS)
+    with ExitStack() as files:
+        writer = csv.DictWriter(files.enter_context(out.open("w", newline="")), OFFSET_COLUMNS)
         writer.writeheader()
+        singles = None
+        if site.singles:
+            fh = files.enter_context(singles_path(out).open("w", newline=""))
+            singles = csv.DictWriter(fh, SINGLE_COLUMNS)
+            singles.writeheader()
         for cam, calib, source, total in plan:
             measurer = CameraMeasurer(site, cam, calib, method=method, corners=corners)
             try:
@@ -95,6 +129,8 @@ def replay(
                     for m in result.pairs:
                         writer.writerow(measurement_row(m, cam.yaw_deg))
                         rows += 1
+                    for m in result.singles:
+                        singles.writerow(single_row(m))
                     if progress:
                         progress(cam.id, index + 1, total)
             except (SourceError, CalibrationError) as exc:

@@ -63,3 +63,67 @@ def test_single_marker_position_in_vessel_axes():
     assert np.abs(across).max() < 0.01
     assert np.abs(along).max() < 0.15
     assert abs(along.mean()) < 0.08
+
+
+def test_replay_writes_single_marker_positions(tmp_path):
+    """A site file with a single marker, a real video file, `topside replay`: the positions land
+    in OFFSETS-singles.csv."""
+    import csv
+    import subprocess
+    import sys
+
+    import cv2
+
+    from db.site import site_to_toml
+
+    calib = Calibration(K, DIST, 640, 480)
+    (tmp_path / "calib").mkdir()
+    calib.save(tmp_path / "calib" / "deck.json")
+    site = Site(
+        name="free decay",
+        dictionary="DICT_ARUCO_MIP_36h12",
+        path=tmp_path / "site.toml",
+        cones=(Cone("A", 0, 0, 0, 1.2, 0.4, 1.0),),
+        pairs=(),
+        cameras=(
+            Camera("deck", "file:deck.avi", "calib/deck.json", (), 10.0, ("x", "z"), ("m",), POSE),
+        ),
+        singles=(Single("m", 7, 0.5),),
+    )
+    (tmp_path / "site.toml").write_text(site_to_toml(site))
+    R_VC = camera_rotation(POSE.yaw_deg, POSE.pitch_deg, POSE.roll_deg)
+    renderer = CameraRenderer(
+        calib,
+        Pose(np.array([POSE.x_m, POSE.y_m, POSE.z_m]), R_VC),
+        [MarkerSpec(7, 0.5, hanging_marker)],
+    )
+    writer = cv2.VideoWriter(
+        str(tmp_path / "deck.avi"),
+        cv2.CAP_OPENCV_MJPEG,
+        cv2.VideoWriter_fourcc(*"MJPG"),
+        10,
+        (640, 480),
+    )
+    for k in range(10):
+        writer.write(renderer.render(k / 10))
+    writer.release()
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "console.cli",
+            "replay",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "o.csv"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader((tmp_path / "o-singles.csv").open()))
+    assert [int(row["frame"]) for row in rows] == list(range(10))
+    for row in rows:
+        truth = hanging_marker(int(row["frame"]) / 10).position_m
+        got = np.array([float(row[k]) for k in ("x_m", "y_m", "z_m")])
+        assert np.linalg.norm(got - truth) < 0.15
