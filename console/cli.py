@@ -251,24 +251,31 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from console.replay import replay
     from worker.sim.bundle import render_bundle
 
-    work = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="topside-demo-"))
-    quiet = args.json
-    if not quiet:
-        print(f"demo: rendering scenario {args.scenario} ({args.camera} cameras) into {work}")
-    with _progress(not quiet) as bar:
-        bundle = render_bundle(
-            args.scenario,
-            work / "bundle",
-            camera=args.camera,
-            duration_s=args.duration,
-            progress=lambda d, t: bar("render", d, t),
-        )
+    with tempfile.TemporaryDirectory(prefix="topside-demo-") as scratch:
+        work = Path(args.out) if args.out else Path(scratch)
+        quiet = args.json
         if not quiet:
-            print("demo: replaying every camera through the measurement path")
-        offsets = work / "offsets.csv"
-        replay(bundle, offsets, progress=bar)
-    ev = evaluate(offsets, bundle / "truth.csv")
-    _emit(args, ev.to_json(), format_table(ev))
+            print(f"demo: working folder {work}")
+            print(f"demo: rendering {args.duration:g} s of {args.scenario} ({args.camera} cameras)")
+        with _progress(not quiet) as bar:
+            bundle = render_bundle(
+                args.scenario,
+                work / "bundle",
+                camera=args.camera,
+                duration_s=args.duration,
+                progress=lambda d, t: bar("render", d, t),
+            )
+            if not quiet:
+                print("demo: replaying every camera's video through the measurement path")
+            offsets = work / "offsets.csv"
+            replay(bundle, offsets, progress=bar)
+        ev = evaluate(offsets, bundle / "truth.csv")
+        if not quiet:
+            print("demo: required: errors below 0.150 m (thesis Table 2.1)")
+            print("demo: the thesis measured MAE 0.034 m (configuration 2), 0.048 m (config. 1)")
+            if not args.out:
+                print("demo: the bundle is deleted afterwards; keep it with --out DIR")
+        _emit(args, ev.to_json(), format_table(ev))
     return 0
 
 
