@@ -148,3 +148,37 @@ def test_cli_site_check_and_import(tmp_path):
     r = run_topside("site", "import", str(path), "--db", str(tmp_path / "other.sqlite"))
     assert r.returncode == 1
     assert "marker id 1 used twice" in r.stderr and "nothing imported" in r.stderr
+
+
+def test_any_damaged_site_file_gives_site_errors_not_crashes(tmp_path):
+    """Property: whatever a line of the example is replaced with, parsing either succeeds or
+    raises SiteError with file:line: field: message entries; never any other exception."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    lines = example_text().splitlines()
+    path = write_site(tmp_path, example_text())
+    values = st.one_of(
+        st.text(max_size=30),
+        st.integers().map(str),
+        st.floats(allow_nan=True, allow_infinity=True).map(repr),
+        st.sampled_from(["[", "]]", "[[pair]]", "x = ", '"', "= 3", "[cone]", "id = 1", "{ }"]),
+    )
+
+    @settings(
+        max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    )
+    @given(index=st.integers(0, len(lines) - 1), keep_key=st.booleans(), value=values)
+    def check(index, keep_key, value):
+        damaged = list(lines)
+        key = damaged[index].split("=")[0] if "=" in damaged[index] else ""
+        damaged[index] = f"{key}= {value}" if keep_key and key else value
+        path.write_text("\n".join(damaged) + "\n")
+        try:
+            parse_site(path)
+        except SiteError as exc:
+            assert exc.problems
+            for p in exc.problems:
+                assert re.match(r".+:\d+: \S+: .+", str(p)), str(p)
+
+    check()
