@@ -70,7 +70,8 @@ class FrameResult:
     detections: list[Detection]
     pairs: list[PairMeasurement] = field(default_factory=list)
     singles: list[SingleMeasurement] = field(default_factory=list)
-    unknown_ids: list[int] = field(default_factory=list)
+    unknown_ids: list[int] = field(default_factory=list)  # in view, not in the site: wrong marker?
+    foreign_ids: list[int] = field(default_factory=list)  # another camera's markers, in view
     duplicate_ids: list[int] = field(default_factory=list)
 
 
@@ -100,7 +101,7 @@ class CameraMeasurer:
         self.expected_ids = {m for p in self.pairs for m in (p.jacket_marker, p.topside_marker)}
         self.expected_ids |= {s.marker for s in self.singles}
         self.site_ids = {m for p in site.pairs for m in (p.jacket_marker, p.topside_marker)}
-        self.site_ids |= {s.marker for s in site.singles}
+        self.site_ids |= {s.marker for s in site.singles}  # every id the site knows
         self._prior: dict[int, tuple[int, np.ndarray]] = {}  # id -> (frame, normal)
 
     def _prior_normal(self, marker_id: int, frame: int) -> np.ndarray | None:
@@ -120,8 +121,9 @@ class CameraMeasurer:
         return pose
 
     def measure(self, image: np.ndarray, t_s: float, frame: int) -> FrameResult:
-        self.calibration.check_frame(image, where=f"camera {self.camera.id} frame {frame}")
-        gray = to_gray(image, where=f"camera {self.camera.id} frame {frame}")
+        where = f"camera {self.camera.id} frame {frame}"
+        gray = to_gray(image, where=where)
+        self.calibration.check_frame(gray, where=where)
         detections = detect(self.detector, gray)
         if self.corners == "edges":
             K, dist = self.calibration.K, self.calibration.dist
@@ -136,7 +138,8 @@ class CameraMeasurer:
             by_id.setdefault(d.marker_id, []).append(d)
         result = FrameResult(frame, t_s, detections)
         result.duplicate_ids = sorted(i for i, ds in by_id.items() if len(ds) > 1)
-        result.unknown_ids = sorted(i for i in by_id if i not in self.expected_ids)
+        result.unknown_ids = sorted(i for i in by_id if i not in self.site_ids)
+        result.foreign_ids = sorted(i for i in by_id if i in self.site_ids - self.expected_ids)
         unique = {i: ds[0] for i, ds in by_id.items() if len(ds) == 1}
         for pair in self.pairs:
             dw, ds = unique.get(pair.jacket_marker), unique.get(pair.topside_marker)

@@ -1,0 +1,81 @@
+"""One camera's frame -> pair measurements: what it reports about the markers it sees."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from db.site import Camera, Cone, Pair, Site
+from worker.calibration import Calibration, CalibrationError
+from worker.geometry import camera_rotation
+from worker.measure import CameraMeasurer
+from worker.sim.render import CameraRenderer, MarkerSpec, Pose
+
+K = np.array([[800.0, 0.0, 320.0], [0.0, 800.0, 240.0], [0.0, 0.0, 1.0]])
+CALIB = Calibration(K, np.zeros(5), 640, 480)
+R_VC = camera_rotation(0.0)
+CAMERA_AT = np.array([0.0, -10.0, 1.0])
+
+SITE = Site(
+    name="t",
+    dictionary="DICT_ARUCO_MIP_36h12",
+    path=Path("site.toml"),
+    cones=(Cone("A", 0, 0, 0, 1.2, 0.4, 1.0), Cone("B", 20, 0, 0, 1.2, 0.4, 1.0)),
+    pairs=(Pair("A1", "A", 1, 2, 0.6, 1.5), Pair("B1", "B", 3, 4, 0.6, 1.5)),
+    cameras=(
+        Camera("cam", "file:x.avi", "c.json", ("A1",), 0.0, ("x", "z")),
+        Camera("other", "file:y.avi", "c.json", ("B1",), 90.0, ("y", "z")),
+    ),
+)
+
+
+def facing(x_m: float, z_m: float):
+    """A marker at (x, 0, z) facing the camera, which looks astern from y = -10."""
+    R_VM = np.column_stack([R_VC[:, 0], [0.0, 0.0, 1.0], -R_VC[:, 2]])
+    return lambda t_s: Pose(np.array([x_m, 0.0, z_m]), R_VM)
+
+
+def render(markers: list[MarkerSpec]) -> np.ndarray:
+    return CameraRenderer(CALIB, Pose(CAMERA_AT, R_VC), markers, seed=3).render(0.0)
+
+
+def test_pair_offset_and_what_else_is_in_view():
+    frame = render(
+        [
+            MarkerSpec(1, 0.6, facing(-0.5, 0.0)),
+            MarkerSpec(2, 0.6, facing(-0.3, 1.8)),  # 0.2 m to port, 0.3 m above set-down
+            MarkerSpec(3, 0.6, facing(1.5, 0.0)),  # the other camera's marker
+            MarkerSpec(42, 0.6, facing(1.5, 1.5)),  # not in the site at all
+        ]
+    )
+    result = CameraMeasurer(SITE, SITE.cameras[0], CALIB).measure(frame, 0.0, 0)
+    assert [m.pair for m in result.pairs] == ["A1"]
+    m = result.pairs[0]
+    np.testing.assert_allclose(m.offset_m, [0.2, 0.0, 0.3], atol=0.01)
+    assert m.sigma_m[1] > 3 * m.sigma_m[0]  # y is this camera's depth
+    assert result.foreign_ids == [3]
+    assert result.unknown_ids == [42]
+    assert result.duplicate_ids == []
+
+
+def test_a_marker_seen_twice_is_flagged_and_not_measured():
+    frame = render(
+        [
+            MarkerSpec(1, 0.6, facing(-0.5, 0.0)),
+            MarkerSpec(2, 0.6, facing(-0.5, 1.5)),
+            MarkerSpec(2, 0.6, facing(1.5, 1.5)),
+        ]
+    )
+    result = CameraMeasurer(SITE, SITE.cameras[0], CALIB).measure(frame, 0.0, 0)
+    assert result.duplicate_ids == [2]
+    assert result.pairs == []
+
+
+def test_bad_frames_are_clear_errors():
+    measurer = CameraMeasurer(SITE, SITE.cameras[0], CALIB)
+    with pytest.raises(ValueError, match="camera cam frame 7 is None"):
+        measurer.measure(None, 0.0, 7)
+    with pytest.raises(CalibrationError, match="is 320x240 px but the calibration is for 640x480"):
+        measurer.measure(np.zeros((240, 320, 3), np.uint8), 0.0, 8)
+    with pytest.raises(ValueError, match="unknown method"):
+        CameraMeasurer(SITE, SITE.cameras[0], CALIB, method="average")
