@@ -42,7 +42,7 @@ class PairMeasurement:
     jacket_area_px2: float
     topside_area_px2: float
     reproj_px: float
-    solution: str  # e.g. "W:clear/0 S:prior/1"
+    solution: str  # joint, jacket and topside choice, e.g. "J:clear W:prior/0 S:unresolved/1"
     method: str
 
     @property
@@ -160,8 +160,13 @@ class CameraMeasurer:
             first = self._solve(dw, pair.marker_size_m, frame, second)
         if self.method == "joint":
             sol = solve_pair_joint(first, second, K, dist)
+            joint = "clear" if sol.resolved else "unresolved"
+            if sol.resolved:
+                for marker in (first, second):
+                    self._prior[marker.marker_id] = (frame, sol.R_CW[:, 2].copy())
         else:
             sol = solve_pair_separate(first, second, K, dist)
+            joint = "-"
         local = marker_to_local(sol.w_t_s, pair.h_m)
         cov_local = MARKER_TO_LOCAL @ sol.cov_w @ MARKER_TO_LOCAL.T
         yaw = self.camera.yaw_deg
@@ -179,7 +184,9 @@ class CameraMeasurer:
             jacket_area_px2=first.area_px2,
             topside_area_px2=second.area_px2,
             reproj_px=sol.reproj_px,
-            solution=f"W:{first.reason}/{first.chosen} S:{second.reason}/{second.chosen}",
+            solution=(
+                f"J:{joint} W:{first.reason}/{first.chosen} S:{second.reason}/{second.chosen}"
+            ),
             method=self.method,
         )
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from worker.geometry import marker_object_points, relative_position
+from worker.geometry import angle_between_deg, marker_object_points, relative_position
 
 # The image rules the second IPPE solution out when its RMS error is both this many times and this
 # many px worse than the first. The margin in px matters: on small markers both errors are tiny and
@@ -26,6 +26,10 @@ CLEAR_MARGIN_PX = 0.5
 # Corner noise (px, 1 sigma) for turning a pose Jacobian into a covariance: estimated from the
 # fit's own residuals, never below this floor (a clean frame must not claim perfection).
 CORNER_SIGMA_FLOOR_PX = 0.05
+# The joint solve's orientation is settled when every mirrored rival (normal more than
+# RIVAL_ANGLE_DEG away) costs this many times more (sum of squares, the floor for the best).
+JOINT_COST_RATIO_CLEAR = 4.0
+RIVAL_ANGLE_DEG = 2.0
 
 
 def corner_sigma_px(rms_px: float, n_residuals: int, n_params: int) -> float:
@@ -134,6 +138,7 @@ class PairSolution:
     reproj_px: float  # RMS over all eight corners
     R_CW: np.ndarray
     t_CW: np.ndarray
+    resolved: bool = False  # the joint solve ruled the mirrored orientation out
 
 
 def _project(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K, dist):
@@ -174,6 +179,19 @@ def solve_pair_separate(
     return PairSolution(w_t_s, G @ cov @ G.T, rms_px, w.R, w.t)
 
 
+def _joint_starts(jacket: MarkerPose, topside: MarkerPose) -> list[np.ndarray]:
+    """Initial (rvec, t_CW, d) for every IPPE candidate orientation of either marker."""
+    d0 = relative_position(jacket.pose.R, jacket.pose.t, topside.pose.t)
+    starts = []
+    for marker in (jacket, topside):
+        for cand in (marker.best, marker.other):
+            rvec = cv2.Rodrigues(cand.R)[0].reshape(3)
+            t0 = cand.t if marker is jacket else cand.t - cand.R @ d0
+            if not any(np.allclose(rvec, s[:3], atol=1e-9) for s in starts):
+                starts.append(np.concatenate([rvec, t0, d0]))
+    return starts
+
+
 def solve_pair_joint(
     jacket: MarkerPose,
     topside: MarkerPose,
@@ -184,7 +202,9 @@ def solve_pair_joint(
     """Both markers at once as parallel planes sharing one orientation (9 unknowns, 16 residuals).
 
     Unknowns: R_CW (rvec), t_CW and d = W_t_S. The topside corners are R (X + d) + t. Started
-    from each marker's chosen pose; Levenberg-Marquardt on cv2.projectPoints' Jacobian.
+    from every IPPE candidate of both markers (Levenberg-Marquardt on cv2.projectPoints'
+    Jacobian): eight corners metres apart tell the mirrored orientations apart far better than
+    one marker's four. `resolved` says whether the best orientation beat every other clearly.
     """
     obj_w = marker_object_points(jacket.size_m)
     obj_s = marker_object_points(topside.size_m)
@@ -198,15 +218,8 @@ def solve_pair_joint(
         Jd[8:] = J6[8:, 3:6] @ R
         return proj - img, np.hstack([J6, Jd])
 
-    starts = []
-    for base in (jacket.pose, topside.pose):
-        rvec = cv2.Rodrigues(base.R)[0].reshape(3)
-        d0 = relative_position(jacket.pose.R, jacket.pose.t, topside.pose.t)
-        t0 = jacket.pose.t if base is jacket.pose else topside.pose.t - base.R @ d0
-        starts.append(np.concatenate([rvec, t0, d0]))
-
-    best_x, best_cost, best_J = None, np.inf, None
-    for x in starts:
+    solutions = []  # (cost, x, J)
+    for x in _joint_starts(jacket, topside):
         lam = 1e-3
         r, J = residual_and_jacobian(x)
         cost = float(r @ r)
@@ -224,15 +237,24 @@ def solve_pair_joint(
                     break
             else:
                 lam *= 10
-        if cost < best_cost:
-            best_x, best_cost, best_J = x, cost, J
+        solutions.append((cost, x, J))
+    solutions.sort(key=lambda s: s[0])
+    best_cost, best_x, best_J = solutions[0]
+    R_CW = cv2.Rodrigues(best_x[:3])[0]
+    rivals = [
+        c
+        for c, x, _ in solutions[1:]
+        if angle_between_deg(cv2.Rodrigues(x[:3])[0][:, 2], R_CW[:, 2]) > RIVAL_ANGLE_DEG
+    ]
+    floor = 16 * CORNER_SIGMA_FLOOR_PX**2
+    ratio = (min(rivals) / max(best_cost, floor)) if rivals else math.inf
     rms_px = float(np.sqrt(best_cost / 16))
     cov = corner_sigma_px(rms_px, 16, 9) ** 2 * np.linalg.pinv(best_J.T @ best_J)
-    R_CW = cv2.Rodrigues(best_x[:3])[0]
     return PairSolution(
         best_x[6:9].copy(),
         cov[6:9, 6:9],
         rms_px,
         R_CW,
         best_x[3:6].copy(),
+        resolved=ratio >= JOINT_COST_RATIO_CLEAR,
     )
