@@ -1,7 +1,7 @@
 """Accuracy and speed figures: calibration against OpenCV's recorded values, per-pair accuracy of
 replay on the rendered thesis procedures 5-7, and the time per frame of detection and pose.
 
-Run from the checkout: `.venv/bin/python bench/accuracy.py` (all of it: about half an hour on two
+Run from the checkout: `.venv/bin/python bench/accuracy.py` (all of it: about 20 minutes on two
 cores), or a part of it, e.g. `--sections accuracy --scenarios c1-p5 --cameras thesis`.
 Progress goes to stderr, the tables to stdout; `--json` prints the whole result as JSON instead.
 
@@ -10,14 +10,18 @@ Sections:
             beside OpenCV 5.0's own run and the published values
   accuracy  every (scenario, camera model) rendered once, replayed with each method, scored with
             console.evaluate; then a summary with the in-plane errors pooled over the cameras
-  timing    ms per frame of detection, pose + pair, and the whole CameraMeasurer.measure, one
-            OpenCV thread, at 1920x1080 and 936x594
+  timing    ms per frame of detection, edge corners, pose + pair, and the whole
+            CameraMeasurer.measure, one OpenCV thread, at 1920x1080 and 936x594
+
+The corner method (CameraMeasurer corners=, default edges) is a further axis: `--corners
+edges,subpix` replays every bundle with both.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import math
 import os
@@ -41,9 +45,10 @@ from console.replay import replay
 from db.site import Pair, parse_site
 from worker.calibrate import CalibrationReport, calibrate_charuco, calibrate_chessboard
 from worker.calibration import Calibration
-from worker.detect import Detection, detect, make_detector
+from worker.detect import Detection, detect, make_detector, to_gray
+from worker.edges import refine_corners
 from worker.geometry import yaw_matrix
-from worker.measure import METHODS, CameraMeasurer
+from worker.measure import CORNERS, METHODS, CameraMeasurer
 from worker.pose import solve_marker, solve_pair_joint, solve_pair_separate
 from worker.sim.bundle import render_bundle
 from worker.sim.scenarios import CAMERA_MODELS, SCENARIOS
@@ -54,6 +59,10 @@ SHARED_REAL = ROOT.parent / "shared" / "data" / "real"
 SECTIONS = ("calib", "accuracy", "timing")
 TIMING_SCENARIO = "c1-p5"
 CAMERA_LABEL = {"hd": "hd 1920x1080", "thesis": "thesis 936x594"}
+CORNER_TEXT = {
+    "edges": "corners from the four fitted marker edges, worker.edges",
+    "subpix": "ArUco CORNER_REFINE_SUBPIX corners",
+}
 
 
 def wrap(text: str) -> str:
@@ -89,17 +98,35 @@ def clean(obj):
 # ---------------------------------------------------------------- header
 
 
-def environment() -> dict:
+def git(*args: str) -> str:
     try:
-        commit = subprocess.run(
-            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=False,
-        ).stdout.strip()
-    except OSError:
-        commit = ""
+        done = subprocess.run(
+            ["git", "-C", str(ROOT), *args], capture_output=True, text=True, timeout=10, check=False
+        )
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    return done.stdout.rstrip() if done.returncode == 0 else ""
+
+
+def project_sources() -> dict[str, str]:
+    """sha256 (12 hex) of every project module this process imported: the code the figures are
+    from, even when the checkout changes while the benchmark runs."""
+    out = {}
+    for module in list(sys.modules.values()):
+        path = getattr(module, "__file__", None)
+        if not path:
+            continue
+        path = Path(path).resolve()
+        if path.is_relative_to(ROOT) and ".venv" not in path.parts and path.is_file():
+            out[str(path.relative_to(ROOT))] = hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+    return dict(sorted(out.items()))
+
+
+def environment() -> dict:
+    commit = git("rev-parse", "--short", "HEAD")
+    dirty = [line[3:] for line in git("status", "--porcelain").splitlines() if line.strip()]
+    sources = project_sources()
+    digest = hashlib.sha256(json.dumps(sources, sort_keys=True).encode()).hexdigest()[:12]
     try:
         usable = len(os.sched_getaffinity(0))
     except AttributeError:
@@ -108,6 +135,9 @@ def environment() -> dict:
         "command": shlex.join([sys.executable, *sys.argv]),
         "started": time.strftime("%Y-%m-%d %H:%M:%S %z"),
         "git_commit": commit or None,
+        "git_uncommitted": dirty,
+        "sources_sha256": sources,
+        "sources_digest": digest,
         "python": platform.python_version(),
         "platform": platform.platform(),
         "opencv": cv2.__version__,
@@ -123,7 +153,15 @@ def format_environment(env: dict) -> str:
         [
             "topside accuracy benchmark",
             f"command:  {env['command']}",
-            f"started:  {env['started']}   git {env['git_commit'] or '?'}",
+            f"started:  {env['started']}",
+            f"code:     git {env['git_commit'] or '?'}, "
+            + (
+                "uncommitted changes in " + ", ".join(env["git_uncommitted"])
+                if env["git_uncommitted"]
+                else "no uncommitted changes"
+            )
+            + f"; imported project modules digest {env['sources_digest']} "
+            f"({len(env['sources_sha256'])} files, sha256 of each in the JSON)",
             f"python {env['python']}, OpenCV {env['opencv']}, numpy {env['numpy']}, "
             f"{env['cpu_count']} cores ({env['cpus_usable']} usable), "
             f"OpenCV threads {env['opencv_threads_default']} (timing section: 1)",
@@ -345,9 +383,8 @@ def progress_logger(label: str, every_s: float = 30.0) -> Callable[..., None]:
     return report
 
 
-def run_one(
-    scenario: str, camera: str, methods: list[str], args: argparse.Namespace, work: Path
-) -> dict:
+def run_one(scenario: str, camera: str, args: argparse.Namespace, work: Path) -> dict:
+    """Renders one bundle, replays it with every (corners, method), scores each."""
     bundle = work / f"{scenario}-{camera}"
     if bundle.exists():
         shutil.rmtree(bundle)
@@ -373,29 +410,32 @@ def run_one(
         "duration_s": meta["duration_s"],
         "bundle_mb": size_mb,
         "render_s": render_s,
-        "methods": {},
+        "corners": {},
     }
     try:
-        for method in methods:
-            offsets = bundle / f"offsets-{method}.csv"
-            log(f"[accuracy] {scenario} {camera}: replay --method {method}")
-            t0 = time.perf_counter()
-            rows = replay(
-                bundle,
-                offsets,
-                method=method,
-                progress=progress_logger(f"{scenario} {camera} {method}"),
-            )
-            replay_s = time.perf_counter() - t0
-            ev = evaluate(offsets, bundle / "truth.csv")
-            out["methods"][method] = {
-                "rows": rows,
-                "replay_s": replay_s,
-                "evaluation": ev.to_json(),
-                "availability_pct": availability(ev),
-                "pooled_in_plane": pooled_in_plane(offsets, bundle / "truth.csv"),
-                "table": format_table(ev),
-            }
+        for corners in args.corners:
+            out["corners"][corners] = {}
+            for method in args.methods:
+                offsets = bundle / f"offsets-{method}-{corners}.csv"
+                log(f"[accuracy] {scenario} {camera}: replay --method {method} --corners {corners}")
+                t0 = time.perf_counter()
+                rows = replay(
+                    bundle,
+                    offsets,
+                    method=method,
+                    corners=corners,
+                    progress=progress_logger(f"{scenario} {camera} {method}/{corners}"),
+                )
+                replay_s = time.perf_counter() - t0
+                ev = evaluate(offsets, bundle / "truth.csv")
+                out["corners"][corners][method] = {
+                    "rows": rows,
+                    "replay_s": replay_s,
+                    "evaluation": ev.to_json(),
+                    "availability_pct": availability(ev),
+                    "pooled_in_plane": pooled_in_plane(offsets, bundle / "truth.csv"),
+                    "table": format_table(ev),
+                }
     finally:
         if args.keep is None:
             shutil.rmtree(bundle, ignore_errors=True)
@@ -405,18 +445,12 @@ def run_one(
 STAT_KEYS = ("mae_m", "max_m", "sigma_m", "mu_m", "p95_m")
 
 
-def format_run(run: dict, eval_tables: bool = False) -> str:
-    """One (scenario, camera model): per camera x', z' (depth for information) and the fused
-    per-cone rows, every method side by side, in mm."""
-    methods = list(run["methods"])
-    label = CAMERA_LABEL.get(run["camera_model"], run["camera_model"])
-    lines = [
-        "",
-        f"-- {run['scenario']} / {label}: {run['frames']} frames per camera at {run['fps']:g} fps "
-        f"({run['duration_s']:.1f} s); render {run['render_s']:.0f} s, "
-        f"bundle {run['bundle_mb']:.0f} MB",
-    ]
-    for method, m in run["methods"].items():
+def format_block(corners: str, by_method: dict[str, dict], eval_tables: bool) -> list[str]:
+    """Per camera x', z' (depth for information) and the fused per-cone rows, the methods side by
+    side, in mm, for one corner method."""
+    methods = list(by_method)
+    lines = [f"   corners: {corners} ({CORNER_TEXT.get(corners, corners)})"]
+    for method, m in by_method.items():
         p = m["pooled_in_plane"]
         lines.append(
             f"   {method}: replay {m['replay_s']:.0f} s, {m['rows']} pair rows, "
@@ -431,11 +465,11 @@ def format_run(run: dict, eval_tables: bool = False) -> str:
     lines += [head, sub]
     for part, title in (("per_camera", "per camera (pair frame)"), ("per_cone", "per cone, fused")):
         lines.append(f"   {title}")
-        by_method = [run["methods"][mm]["evaluation"][part] for mm in methods]
-        for i, first in enumerate(by_method[0]):
+        stats_by_method = [by_method[mm]["evaluation"][part] for mm in methods]
+        for i, first in enumerate(stats_by_method[0]):
             line = f"{first['group']:<22}{first['axis']:<7}{first['n']:>5}"
             avails = []
-            for stats in by_method:
+            for stats in stats_by_method:
                 st = stats[i]
                 for key in STAT_KEYS:
                     v = st[key]
@@ -447,18 +481,31 @@ def format_run(run: dict, eval_tables: bool = False) -> str:
                 else "  " + "/".join(f"{a:.1f}" for a in avails)
             )
             lines.append(line)
-    lines.append(
-        "   overall fused: "
-        + ", ".join(
-            f"{mm} MAE {1000 * (m['evaluation']['overall']['mae_m'] or math.nan):.2f} mm "
-            f"MAX {1000 * (m['evaluation']['overall']['max_m'] or math.nan):.2f} mm "
-            f"avail {m['evaluation']['overall']['avail_pct']:.1f}%"
-            for mm, m in run["methods"].items()
+    overall = []
+    for mm, m in by_method.items():
+        o = m["evaluation"]["overall"]
+        overall.append(
+            f"{mm} MAE {fnum(None if o['mae_m'] is None else 1000 * o['mae_m'], '.2f')} mm "
+            f"MAX {fnum(None if o['max_m'] is None else 1000 * o['max_m'], '.2f')} mm "
+            f"avail {o['avail_pct']:.1f}%"
         )
-    )
+    lines.append("   overall fused: " + ", ".join(overall))
     if eval_tables:
-        for method, m in run["methods"].items():
+        for method, m in by_method.items():
             lines += ["", f"   console.evaluate.format_table, method {method}:", m["table"]]
+    return lines
+
+
+def format_run(run: dict, eval_tables: bool = False) -> str:
+    label = CAMERA_LABEL.get(run["camera_model"], run["camera_model"])
+    lines = [
+        "",
+        f"-- {run['scenario']} / {label}: {run['frames']} frames per camera at {run['fps']:g} fps "
+        f"({run['duration_s']:.1f} s); render {run['render_s']:.0f} s, "
+        f"bundle {run['bundle_mb']:.0f} MB",
+    ]
+    for corners, by_method in run["corners"].items():
+        lines += format_block(corners, by_method, eval_tables)
     return "\n".join(lines)
 
 
@@ -472,56 +519,64 @@ SUMMARY_NOTE = (
 def summary_rows(runs: list[dict], methods: list[str]) -> list[dict]:
     rows = []
     for run in runs:
-        row = {"scenario": run["scenario"], "camera_model": run["camera_model"]}
-        for method in methods:
-            m = run["methods"].get(method)
-            if m is None:
-                continue
-            p = m["pooled_in_plane"]
-            row[method] = {
-                "mae_m": p["mae_m"],
-                "max_m": p["max_m"],
-                "sigma_m": p["sigma_m"],
-                "mu_m": p["mu_m"],
-                "p95_m": p["p95_m"],
-                "n": p["n"],
-                "min_avail_pct": min(m["availability_pct"].values(), default=0.0),
-                "fused_mae_m": m["evaluation"]["overall"]["mae_m"],
-                "fused_max_m": m["evaluation"]["overall"]["max_m"],
+        for corners, by_method in run["corners"].items():
+            row = {
+                "scenario": run["scenario"],
+                "camera_model": run["camera_model"],
+                "corners": corners,
             }
-        if "marker" in row and "joint" in row and row["joint"]["mae_m"]:
-            row["gain"] = row["marker"]["mae_m"] / row["joint"]["mae_m"]
-        rows.append(row)
+            for method in methods:
+                m = by_method.get(method)
+                if m is None:
+                    continue
+                p = m["pooled_in_plane"]
+                row[method] = {
+                    "mae_m": p["mae_m"],
+                    "max_m": p["max_m"],
+                    "sigma_m": p["sigma_m"],
+                    "mu_m": p["mu_m"],
+                    "p95_m": p["p95_m"],
+                    "n": p["n"],
+                    "min_avail_pct": min(m["availability_pct"].values(), default=0.0),
+                    "fused_mae_m": m["evaluation"]["overall"]["mae_m"],
+                    "fused_max_m": m["evaluation"]["overall"]["max_m"],
+                }
+            if "marker" in row and "joint" in row and row["joint"]["mae_m"]:
+                row["gain"] = row["marker"]["mae_m"] / row["joint"]["mae_m"]
+            rows.append(row)
     return rows
+
+
+def _mm(m: dict | None, keys: tuple[str, ...], width: int = 8) -> str:
+    if m is None:
+        return f"{'-':>{width * len(keys)}}"
+    return "".join(fnum(None if m[k] is None else 1000 * m[k], f">{width}.2f") for k in keys)
 
 
 def format_summary(rows: list[dict], methods: list[str]) -> str:
     lines = ["", "=" * 100, "2b. SUMMARY: per-pair in-plane accuracy (mm)"]
     lines.append(wrap(SUMMARY_NOTE))
-    head = f"{'scenario':<9}{'camera':<16}"
-    sub = f"{'':<25}"
+    both = "marker" in methods and "joint" in methods
+    head = f"{'scenario':<9}{'camera':<16}{'corners':<8}"
+    sub = f"{'':<33}"
     for method in methods:
         head += f"{'-- ' + method + ' --':^24}"
         sub += f"{'MAE':>8}{'MAX':>8}{'sigma':>8}"
-    if "marker" in methods and "joint" in methods:
+    if both:
         head += f"{'gain':>7}"
         sub += f"{'':>7}"
     head += f"{'avail%':>8}"
     lines += [head, sub]
     for r in rows:
         line = f"{r['scenario']:<9}{CAMERA_LABEL.get(r['camera_model'], r['camera_model']):<16}"
+        line += f"{r['corners']:<8}"
         avail = []
         for method in methods:
             m = r.get(method)
-            if m is None:
-                line += f"{'-':>24}"
-                continue
-            line += "".join(
-                fnum(None if m[k] is None else 1000 * m[k], ">8.2f")
-                for k in ("mae_m", "max_m", "sigma_m")
-            )
-            avail.append(m["min_avail_pct"])
-        if "marker" in methods and "joint" in methods:
+            line += _mm(m, ("mae_m", "max_m", "sigma_m"))
+            if m is not None:
+                avail.append(m["min_avail_pct"])
+        if both:
             line += fnum(r.get("gain"), ">7.2f")
         line += fnum(min(avail) if avail else None, ">8.1f")
         lines.append(line)
@@ -530,24 +585,17 @@ def format_summary(rows: list[dict], methods: list[str]) -> str:
     lines.append(
         "   fused vessel axes (console.evaluate overall: x, y, z of every monitored cone pooled)"
     )
-    head = f"{'scenario':<9}{'camera':<16}"
-    sub = f"{'':<25}"
+    head = f"{'scenario':<9}{'camera':<16}{'corners':<8}"
+    sub = f"{'':<33}"
     for method in methods:
         head += f"{'-- ' + method + ' --':^16}"
         sub += f"{'MAE':>8}{'MAX':>8}"
     lines += [head, sub]
     for r in rows:
         line = f"{r['scenario']:<9}{CAMERA_LABEL.get(r['camera_model'], r['camera_model']):<16}"
+        line += f"{r['corners']:<8}"
         for method in methods:
-            m = r.get(method)
-            line += (
-                f"{'-':>16}"
-                if m is None
-                else "".join(
-                    fnum(None if m[k] is None else 1000 * m[k], ">8.2f")
-                    for k in ("fused_mae_m", "fused_max_m")
-                )
-            )
+            line += _mm(r.get(method), ("fused_mae_m", "fused_max_m"))
         lines.append(line)
     return "\n".join(lines)
 
@@ -557,11 +605,12 @@ def run_accuracy(args: argparse.Namespace, emit: Callable[[str], None]) -> dict:
     emit("\n" + "=" * 100)
     emit("2. PER-PAIR ACCURACY of replay on the rendered thesis procedures")
     emit(
-        "   "
-        f"({', '.join(scenarios)}; cameras {', '.join(cameras)}; methods {', '.join(methods)}; "
-        f"{args.fps:g} fps; "
-        + ("full procedure length" if args.duration is None else f"first {args.duration:g} s")
-        + f"; seed {args.seed})"
+        wrap(
+            f"({', '.join(scenarios)}; cameras {', '.join(cameras)}; methods {', '.join(methods)}; "
+            f"corners {', '.join(args.corners)}; {args.fps:g} fps; "
+            + ("full procedure length" if args.duration is None else f"first {args.duration:g} s")
+            + f"; seed {args.seed})"
+        )
     )
     emit(
         wrap(
@@ -584,7 +633,7 @@ def run_accuracy(args: argparse.Namespace, emit: Callable[[str], None]) -> dict:
     try:
         for scenario in scenarios:
             for camera in cameras:
-                run = run_one(scenario, camera, methods, args, work)
+                run = run_one(scenario, camera, args, work)
                 runs.append(run)
                 emit(format_run(run, args.eval_tables))
     finally:
@@ -593,12 +642,14 @@ def run_accuracy(args: argparse.Namespace, emit: Callable[[str], None]) -> dict:
     rows = summary_rows(runs, methods)
     emit(format_summary(rows, methods))
     for run in runs:
-        for m in run["methods"].values():
-            del m["table"]
+        for by_method in run["corners"].values():
+            for m in by_method.values():
+                del m["table"]
     return {
         "fps": args.fps,
         "duration_s": args.duration,
         "seed": args.seed,
+        "corners": args.corners,
         "seconds": time.perf_counter() - t0,
         "note": SUMMARY_NOTE,
         "runs": runs,
@@ -658,8 +709,13 @@ def time_camera_model(camera: str, args: argparse.Namespace, work: Path) -> dict
             calib = Calibration.load(cam.calibration_path(site))
             K, dist = calib.K, calib.dist
             pairs = [site.pair(p) for p in cam.pairs]
+            wanted = {m for p in pairs for m in (p.jacket_marker, p.topside_marker)}
             detector = make_detector(site.dictionary)
-            measurers = {m: CameraMeasurer(site, cam, calib, method=m) for m in METHODS}
+            measurers = {
+                (m, c): CameraMeasurer(site, cam, calib, method=m, corners=c)
+                for c in CORNERS
+                for m in METHODS
+            }
             source = FileSource(bundle / "videos" / f"{cam.id}.avi")
             for index, t_s, image in source.frames():
                 if index >= args.timing_frames:
@@ -667,14 +723,23 @@ def time_camera_model(camera: str, args: argparse.Namespace, work: Path) -> dict
                 t0 = time.perf_counter_ns()
                 dets = detect(detector, image)
                 samples["detect"].append(time.perf_counter_ns() - t0)
+                t0 = time.perf_counter_ns()
+                gray = to_gray(image)
+                refined = [
+                    Detection(d.marker_id, refine_corners(gray, d.corners_px, K, dist))
+                    if d.marker_id in wanted
+                    else d
+                    for d in dets
+                ]
+                samples["edges"].append(time.perf_counter_ns() - t0)
                 for method in ("marker", "joint"):
                     t0 = time.perf_counter_ns()
-                    n = pose_and_pair(dets, pairs, K, dist, method)
+                    n = pose_and_pair(refined, pairs, K, dist, method)
                     samples[f"pose+pair {method}"].append(time.perf_counter_ns() - t0)
-                for method in ("marker", "joint"):
+                for (method, corners), measurer in measurers.items():
                     t0 = time.perf_counter_ns()
-                    measurers[method].measure(image, t_s, index)
-                    samples[f"measure {method}"].append(time.perf_counter_ns() - t0)
+                    measurer.measure(image, t_s, index)
+                    samples[f"measure {method} {corners}"].append(time.perf_counter_ns() - t0)
                 frames += 1
                 pairs_found += n
     finally:
@@ -694,18 +759,27 @@ def time_camera_model(camera: str, args: argparse.Namespace, work: Path) -> dict
 
 STAGE_TEXT = {
     "detect": "detection (worker.detect.detect, make_detector default)",
+    "edges": "edge corners of the pair (to_gray + 2x refine_corners)",
     "pose+pair marker": "pose + pair, marker (2x solve_marker + solve_pair_separate)",
     "pose+pair joint": "pose + pair, joint (2x solve_marker + solve_pair_joint)",
-    "measure marker": "CameraMeasurer.measure, method marker",
-    "measure joint": "CameraMeasurer.measure, method joint",
 }
+
+
+def stage_text(key: str) -> str:
+    if key.startswith("measure "):
+        _, method, corners = key.split()
+        return f"CameraMeasurer.measure, {method}, corners {corners}"
+    return STAGE_TEXT.get(key, key)
 
 
 def format_timing(result: dict) -> str:
     lines = ["", "=" * 100, "3. TIME PER FRAME, one OpenCV thread (cv2.setNumThreads(1))"]
     lines.append(
-        "   frames decoded before timing (decoding not included); fps = 1000 / p50; "
-        "one frame = one camera image with one marker pair"
+        wrap(
+            "frames decoded before timing (decoding not included); fps = 1000 / p50; one frame = "
+            "one camera image with one marker pair; the whole measure = detection + (edge "
+            "corners) + pose + pair + bookkeeping"
+        )
     )
     for r in result["models"]:
         lines.append("")
@@ -717,7 +791,7 @@ def format_timing(result: dict) -> str:
         lines.append(f"{'stage':<62}{'p50 ms':>9}{'p99 ms':>9}{'mean ms':>9}{'fps':>8}")
         for key, s in r["stages"].items():
             lines.append(
-                f"{STAGE_TEXT.get(key, key):<62}{s['p50_ms']:>9.2f}{s['p99_ms']:>9.2f}"
+                f"{stage_text(key):<62}{s['p50_ms']:>9.2f}{s['p99_ms']:>9.2f}"
                 f"{s['mean_ms']:>9.2f}{s['fps_p50']:>8.1f}"
             )
     return "\n".join(lines)
@@ -780,6 +854,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         type=comma_list(METHODS, "method"),
         default="marker,joint",
         help="comma list of measurement methods",
+    )
+    p.add_argument(
+        "--corners",
+        type=comma_list(CORNERS, "corner method"),
+        default=CORNERS[0],
+        help="comma list of corner methods (CameraMeasurer corners=): "
+        + ", ".join(f"{k} = {v}" for k, v in CORNER_TEXT.items()),
     )
     p.add_argument(
         "--fps",

@@ -132,3 +132,24 @@ def test_joint_covariance_matches_the_scatter():
     ratio = actual / predicted
     assert np.all(ratio > 0.5) and np.all(ratio < 2.0), ratio
     assert predicted[2] > 3 * predicted[0]  # depth is far worse than in-plane
+
+
+def test_joint_solve_resolves_the_ambiguity_single_markers_cannot():
+    """60 px markers at 10 degrees, a pair 2.5 m apart: each marker alone picks the mirrored
+    pose about a quarter of the time; the joint solve, started from every candidate, almost
+    never, and says when it is sure."""
+    rng = np.random.default_rng(11)
+    R = facing_camera(10.0)
+    t_w = np.array([0.0, 1.25, 1000.0 / 60])
+    t_s = t_w + R @ np.array([0.2, 2.5, 0.0])
+    n, single_wrong, joint_wrong, resolved = 300, 0, 0, 0
+    for _ in range(n):
+        w = solve_marker(1, project(R, t_w) + noise(rng), 1.0, K, DIST)
+        s = solve_marker(2, project(R, t_s) + noise(rng), 1.0, K, DIST)
+        single_wrong += mirrored(w.best.normal, R, t_w)
+        sol = solve_pair_joint(w, s, K, DIST)
+        joint_wrong += mirrored(sol.R_CW[:, 2], R, t_w)
+        resolved += sol.resolved
+    assert single_wrong / n > 0.10
+    assert joint_wrong / n < 0.02
+    assert resolved / n > 0.5
