@@ -12,6 +12,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from db.store import DB_ENV, DEFAULT_DB
+from worker import software_version
 
 EPILOG = f"""
 The store: the commands that read or write it (site import, calibrate) take --db PATH, else
@@ -299,6 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    p.add_argument("--version", action="version", version=software_version())
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--json", action="store_true", help="print machine-readable JSON")
     store = argparse.ArgumentParser(add_help=False)

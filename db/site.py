@@ -251,6 +251,10 @@ class _Reader:
             self.problem(table, index, key, f"{label}.{key}", f"must be > 0, got {entry[key]}")
 
 
+def _is_str(raw: dict, key: str) -> bool:
+    return isinstance(raw.get(key), str)
+
+
 def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
     """Reads and validates a site file; raises SiteError listing every problem found."""
     path = Path(path)
@@ -309,7 +313,7 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
         ):
             cones.append(Cone(**e))
     cone_names = {c.name for c in cones} | {
-        raw.get("name") for raw in entries("cone") if isinstance(raw, dict)
+        raw["name"] for raw in entries("cone") if isinstance(raw, dict) and _is_str(raw, "name")
     }
 
     pairs: list[Pair] = []
@@ -348,7 +352,9 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
         if all(k in e for k in _PAIR_FIELDS):
             pairs.append(Pair(**e))
     # Entries with problems of their own still count as known, so no error cascades from them.
-    pair_ids = {raw.get("id") for raw in entries("pair") if isinstance(raw, dict)}
+    pair_ids = {
+        raw["id"] for raw in entries("pair") if isinstance(raw, dict) and _is_str(raw, "id")
+    }
 
     singles: list[Single] = []
     for i, raw in enumerate(entries("single")):
@@ -360,7 +366,9 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
             claim_marker("single", i, "marker", f"single[{i}].marker", e["marker"])
         if all(k in e for k in _SINGLE_FIELDS):
             singles.append(Single(**e))
-    single_ids = {raw.get("id") for raw in entries("single") if isinstance(raw, dict)}
+    single_ids = {
+        raw["id"] for raw in entries("single") if isinstance(raw, dict) and _is_str(raw, "id")
+    }
 
     cameras: list[Camera] = []
     for i, raw in enumerate(entries("camera")):
@@ -380,6 +388,10 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
             cpath = Path(calib) if Path(calib).is_absolute() else path.parent / calib
             if not cpath.is_file():
                 r.problem("camera", i, "calibration", f"{label}.calibration", f"no file {cpath}")
+        for key in ("pairs", "singles", "axes"):
+            if key in e and not all(isinstance(v, str) for v in e[key]):
+                r.problem("camera", i, key, f"{label}.{key}", "must be a list of names (strings)")
+                e[key] = [v for v in e[key] if isinstance(v, str)]
         for p in e.get("pairs", []):
             if p not in pair_ids:
                 r.problem("camera", i, "pairs", f"{label}.pairs", f"unknown pair '{p}'")

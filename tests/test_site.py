@@ -162,11 +162,14 @@ def test_any_damaged_site_file_gives_site_errors_not_crashes(tmp_path):
         st.text(max_size=30),
         st.integers().map(str),
         st.floats(allow_nan=True, allow_infinity=True).map(repr),
-        st.sampled_from(["[", "]]", "[[pair]]", "x = ", '"', "= 3", "[cone]", "id = 1", "{ }"]),
+        st.sampled_from(
+            ["[", "]]", "[[pair]]", "x = ", '"', "= 3", "[cone]", "id = 1", "{ }", "[{}]", "[1, 2]"]
+        ),
+        st.sampled_from(["{ a = 1 }", '["A1", 3]', "[[]]", "true", "1979-05-27", "-0.0", "1e999"]),
     )
 
     @settings(
-        max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+        max_examples=400, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
     )
     @given(index=st.integers(0, len(lines) - 1), keep_key=st.booleans(), value=values)
     def check(index, keep_key, value):

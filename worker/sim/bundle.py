@@ -8,13 +8,13 @@ import json
 import math
 import zlib
 from collections.abc import Callable
-from importlib import metadata
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from db.site import Camera, Pair, Site, parse_site, site_to_toml
+from worker import software_version
 from worker.calibration import Calibration
 from worker.sim.render import CameraRenderer, MarkerSpec, Panel, Pose
 from worker.sim.scenarios import (
@@ -39,13 +39,6 @@ TOPSIDE_BGR = (70, 74, 80)
 CONE_BGR = (40, 120, 215)
 LEG_DEPTH_M = 14.0  # how far down the jacket leg is drawn
 COLUMN_HEIGHT_M = 10.0
-
-
-def software_version() -> str:
-    try:
-        return f"topside {metadata.version('topside')}"
-    except metadata.PackageNotFoundError:
-        return "topside (not installed)"
 
 
 def calibration_for(model: CameraModel, cam: CameraSpec) -> Calibration:
