@@ -346,7 +346,7 @@ def pooled_in_plane(offsets: Path, truth: Path) -> dict:
         errors += [ex, ez]
         per_axis["x'"].append(ex)
         per_axis["z'"].append(ez)
-        unresolved += "unresolved" in r["solution"]
+        unresolved += pose_unresolved(r["solution"])
     e = np.array(errors)
     if e.size == 0:
         return {"n": 0, "mae_m": None, "max_m": None, "sigma_m": None, "mu_m": None, "p95_m": None}
@@ -363,6 +363,14 @@ def pooled_in_plane(offsets: Path, truth: Path) -> dict:
         "mae_z_m": float(np.mean(np.abs(per_axis["z'"]))),
         "unresolved_rows": unresolved,
     }
+
+
+def pose_unresolved(solution: str) -> bool:
+    """Whether the pose a row used was taken without proof: the joint solve's own verdict
+    ('J:...'), or, for the marker method ('J:-'), either marker's."""
+    if "J:-" in solution:
+        return "unresolved" in solution
+    return "J:unresolved" in solution
 
 
 def availability(ev: Evaluation) -> dict[str, float]:
@@ -454,7 +462,7 @@ def format_block(corners: str, by_method: dict[str, dict], eval_tables: bool) ->
         p = m["pooled_in_plane"]
         lines.append(
             f"   {method}: replay {m['replay_s']:.0f} s, {m['rows']} pair rows, "
-            f"{p.get('unresolved_rows', 0)} with an unresolved pose ambiguity (W or S)"
+            f"{p.get('unresolved_rows', 0)} unresolved (joint: own; marker: W or S)"
         )
     head = f"{'group':<22}{'axis':<7}{'n':>5}"
     sub = f"{'':<34}"
