@@ -119,8 +119,10 @@ def test_joint_solve_beats_separate_markers(side_px):
     sep, joint, _ = pair_errors(side_px, 200, seed=side_px)
     rms_sep = np.sqrt((sep**2).mean(axis=0))
     rms_joint = np.sqrt((joint**2).mean(axis=0))
-    # In-plane horizontal (W x) and depth (W z) gain; vertical (W y) no worse.
-    assert rms_joint[0] < 0.85 * rms_sep[0]
+    # In-plane horizontal (W x) and depth (W z) gain; vertical (W y) no worse. (Without the
+    # fallback for markers that are not parallel the x gain is ~0.7; with it, a few noisy
+    # frames of parallel markers fall back too, ~0.88.)
+    assert rms_joint[0] < 0.9 * rms_sep[0]
     assert rms_joint[2] < 0.9 * rms_sep[2]
     assert rms_joint[1] < 1.1 * rms_sep[1]
 
@@ -153,3 +155,33 @@ def test_joint_solve_resolves_the_ambiguity_single_markers_cannot():
     assert single_wrong / n > 0.10
     assert joint_wrong / n < 0.02
     assert resolved / n > 0.5
+
+
+def turned(R: np.ndarray, deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    return R @ np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+
+
+@pytest.mark.parametrize(("turn_deg", "falls_back"), [(90.0, False), (180.0, False), (3.0, True)])
+def test_a_topside_marker_mounted_turned_or_askew(turn_deg, falls_back):
+    """A marker mounted a quarter or half turn round is harmless (thesis Table 4.10); one a few
+    degrees askew is not parallel to its jacket marker, and the separate poses take over."""
+    rng = np.random.default_rng(int(turn_deg))
+    R = facing_camera(10.0)
+    t_w = np.array([0.0, 1.25, 10.0])
+    d = np.array([0.2, 2.5, 0.0])
+    t_s = t_w + R @ d
+    errors, fallbacks = [], 0
+    for _ in range(60):
+        w = solve_marker(1, project(R, t_w) + noise(rng), 1.0, K, DIST)
+        s = solve_marker(2, project(turned(R, turn_deg), t_s) + noise(rng), 1.0, K, DIST)
+        sol = solve_pair_joint(w, s, K, DIST)
+        errors.append(sol.w_t_s - d)
+        fallbacks += not sol.joint
+        assert abs(math.remainder(sol.roll_deg - turn_deg, 360.0)) < 1.5
+    rms = np.sqrt(np.mean(np.square(errors), axis=0))
+    assert rms[0] < 0.02 and rms[1] < 0.01  # in-plane, as good as parallel markers
+    if falls_back:
+        assert fallbacks >= 55
+    else:
+        assert fallbacks <= 10

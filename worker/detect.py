@@ -26,6 +26,7 @@ REFINE_METHODS = {
 class Detection:
     marker_id: int
     corners_px: np.ndarray  # (4, 2) float64, TL, TR, BR, BL
+    refined: bool = False  # corners taken again from the fitted marker edges (worker.edges)
 
 
 def get_dictionary(dictionary: str | cv2.aruco.Dictionary) -> cv2.aruco.Dictionary:

@@ -13,9 +13,14 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from worker.detect import Detection
+
 SAMPLES_PER_EDGE = 24
 END_MARGIN = 0.12  # fraction of each edge left out at both ends, away from the corner blur
 STEP_PX = 0.25
+# Edge points off the fitted line by more than 3 robust sigmas are dropped; in normalised image
+# coordinates, so this floor (about 0.05 px at f = 1000 px) keeps clean edges whole.
+OUTLIER_FLOOR = 5e-5
 
 
 def _normalised(points_px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -58,12 +63,24 @@ def _edge_points(gray: np.ndarray, a: np.ndarray, b: np.ndarray, reach_px: float
     return base[keep] + np.outer(pos[keep], normal)
 
 
-def _fit_line(points: np.ndarray) -> tuple[np.ndarray, float]:
-    """Total least squares line n.x = c through (n, 2) points."""
-    centre = points.mean(axis=0)
-    _, _, vt = np.linalg.svd(points - centre)
-    n = vt[1]
-    return n, float(n @ centre)
+def _fit_line(points: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """Total least squares line n.x = c through (n, 2) points, refitted without the points
+    that lie off it (something dark in the quiet zone along part of an edge); None when too
+    few points are left."""
+    keep = np.ones(len(points), bool)
+    for _ in range(2):
+        centre = points[keep].mean(axis=0)
+        _, _, vt = np.linalg.svd(points[keep] - centre)
+        n = vt[1]
+        c = float(n @ centre)
+        dev = points @ n - c
+        mad = float(np.median(np.abs(dev[keep] - np.median(dev[keep]))))
+        keep = np.abs(dev) <= max(3.0 * 1.4826 * mad, OUTLIER_FLOOR)
+        if keep.sum() < SAMPLES_PER_EDGE // 2:
+            return None
+    centre = points[keep].mean(axis=0)
+    _, _, vt = np.linalg.svd(points[keep] - centre)
+    return vt[1], float(vt[1] @ centre)
 
 
 def _corners_from_edges(
@@ -74,7 +91,10 @@ def _corners_from_edges(
         pts = _edge_points(gray, c[i], c[(i + 1) % 4], reach_px)
         if len(pts) < SAMPLES_PER_EDGE // 2:
             return None
-        lines.append(_fit_line(_normalised(pts, K, dist)))
+        line = _fit_line(_normalised(pts, K, dist))
+        if line is None:
+            return None
+        lines.append(line)
     out = np.empty((4, 2))
     for i in range(4):
         (n1, c1), (n2, c2) = lines[i - 1], lines[i]
@@ -86,16 +106,23 @@ def _corners_from_edges(
 
 
 def refine_corners(
-    gray: np.ndarray, corners_px: np.ndarray, K: np.ndarray, dist: np.ndarray, passes: int = 2
+    gray: np.ndarray,
+    corners_px: np.ndarray,
+    K: np.ndarray,
+    dist: np.ndarray,
+    module_count: int = 8,
+    passes: int = 2,
 ) -> np.ndarray:
     """Corners (4, 2) refined from the four outer edges; the input corners if any edge fails.
+
+    module_count: modules across the marker, its bits and the black border (8 for 6x6).
 
     A second pass re-centres the profiles on the edges found by the first: a profile that sits
     off-centre on a blurred edge sees one plateau less well than the other.
     """
     c = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
     side_px = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
-    module_px = side_px / 8.0  # a 6x6 marker and its border: 8 modules a side
+    module_px = side_px / module_count
     # The black border and the white quiet zone are a module wide each: stay inside both.
     reach_px = float(np.clip(0.8 * module_px, 1.0, 6.0))
     refined = c
@@ -105,3 +132,13 @@ def refine_corners(
             return c
         refined = found
     return refined
+
+
+def refine_detection(
+    gray: np.ndarray, det: Detection, K: np.ndarray, dist: np.ndarray, module_count: int = 8
+) -> Detection:
+    """The detection with edge-fitted corners, marked refined; unchanged when refining fails."""
+    corners = refine_corners(gray, det.corners_px, K, dist, module_count)
+    if corners is det.corners_px or np.array_equal(corners, det.corners_px):
+        return det
+    return Detection(det.marker_id, corners, refined=True)

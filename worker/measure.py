@@ -11,7 +11,7 @@ import numpy as np
 from db.site import Camera, Site
 from worker.calibration import Calibration
 from worker.detect import Detection, detect, make_detector, to_gray
-from worker.edges import refine_corners
+from worker.edges import refine_detection
 from worker.geometry import (
     MARKER_TO_LOCAL,
     camera_rotation,
@@ -42,8 +42,11 @@ class PairMeasurement:
     jacket_area_px2: float
     topside_area_px2: float
     reproj_px: float
-    solution: str  # joint, jacket and topside choice, e.g. "J:clear W:prior/0 S:unresolved/1"
+    # The choices made: joint solve, jacket and topside pose, corners from edges, e.g.
+    # "J:clear W:prior/0 S:unresolved/1 E:2/2"
+    solution: str
     method: str
+    roll_deg: float = 0.0  # topside marker turned in its plane against the jacket marker
 
     @property
     def sigma_m(self) -> np.ndarray:
@@ -96,6 +99,7 @@ class CameraMeasurer:
         self.calibration = calibration
         self.method = method
         self.detector = make_detector(site.dictionary)
+        self.module_count = self.detector.getDictionary().markerSize + 2  # bits and border
         self.pairs = [site.pair(p) for p in camera.pairs]
         self.singles = [site.single(s) for s in camera.singles]
         self.expected_ids = {m for p in self.pairs for m in (p.jacket_marker, p.topside_marker)}
@@ -116,7 +120,7 @@ class CameraMeasurer:
         if prior is None and partner is not None and partner.reason == "clear":
             prior = partner.pose.normal
         pose = solve_marker(det.marker_id, det.corners_px, size_m, K, dist, prior)
-        if pose.reason in ("clear", "prior"):
+        if pose.reason == "clear":  # a choice made by the prior must not renew the prior
             self._prior[det.marker_id] = (frame, pose.pose.normal)
         return pose
 
@@ -128,7 +132,7 @@ class CameraMeasurer:
         if self.corners == "edges":
             K, dist = self.calibration.K, self.calibration.dist
             detections = [
-                Detection(d.marker_id, refine_corners(gray, d.corners_px, K, dist))
+                refine_detection(gray, d, K, dist, self.module_count)
                 if d.marker_id in self.expected_ids
                 else d
                 for d in detections
@@ -159,11 +163,16 @@ class CameraMeasurer:
         if first.reason != "clear" and second.reason == "clear":
             first = self._solve(dw, pair.marker_size_m, frame, second)
         if self.method == "joint":
-            sol = solve_pair_joint(first, second, K, dist)
-            joint = "clear" if sol.resolved else "unresolved"
-            if sol.resolved:
+            prior = self._prior_normal(pair.jacket_marker, frame)
+            sol = solve_pair_joint(first, second, K, dist, prior_normal=prior)
+            if not sol.joint:
+                joint = "not-parallel"
+            elif sol.resolved:
+                joint = "clear"
                 for marker in (first, second):
                     self._prior[marker.marker_id] = (frame, sol.R_CW[:, 2].copy())
+            else:
+                joint = "prior" if prior is not None else "unresolved"
         else:
             sol = solve_pair_separate(first, second, K, dist)
             joint = "-"
@@ -186,7 +195,9 @@ class CameraMeasurer:
             reproj_px=sol.reproj_px,
             solution=(
                 f"J:{joint} W:{first.reason}/{first.chosen} S:{second.reason}/{second.chosen}"
+                f" E:{int(dw.refined) + int(ds.refined)}/2"
             ),
+            roll_deg=sol.roll_deg,
             method=self.method,
         )
 

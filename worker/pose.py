@@ -10,7 +10,7 @@ which takes the orientation from points metres apart instead of one marker's wid
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -30,6 +30,10 @@ CORNER_SIGMA_FLOOR_PX = 0.05
 # RIVAL_ANGLE_DEG away) costs this many times more (sum of squares, the floor for the best).
 JOINT_COST_RATIO_CLEAR = 4.0
 RIVAL_ANGLE_DEG = 2.0
+# Markers that are not parallel (a topside tilted against the jacket, a plate bent) fit the joint
+# model far worse than two separate poses: then the separate poses are used.
+NOT_PARALLEL_FACTOR = 2.0
+NOT_PARALLEL_MARGIN_PX = 0.05
 
 
 def corner_sigma_px(rms_px: float, n_residuals: int, n_params: int) -> float:
@@ -139,6 +143,8 @@ class PairSolution:
     R_CW: np.ndarray
     t_CW: np.ndarray
     resolved: bool = False  # the joint solve ruled the mirrored orientation out
+    roll_deg: float = 0.0  # the topside marker's rotation in its own plane relative to W
+    joint: bool = False  # from the joint solve (False: two separate poses)
 
 
 def _project(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K, dist):
@@ -176,20 +182,57 @@ def solve_pair_separate(
         dx = np.zeros(12)
         dx[i] = 1e-6
         G[:, i] = (offset(x0 + dx) - offset(x0 - dx)) / 2e-6
-    return PairSolution(w_t_s, G @ cov @ G.T, rms_px, w.R, w.t)
+    return PairSolution(w_t_s, G @ cov @ G.T, rms_px, w.R, w.t, roll_deg=_in_plane_deg(w.R, s.R))
 
 
-def _joint_starts(jacket: MarkerPose, topside: MarkerPose) -> list[np.ndarray]:
+def _nearest(marker: MarkerPose, normal: np.ndarray) -> MarkerPose:
+    """The marker with its IPPE candidate nearest to a normal chosen."""
+    chosen = 0 if float(marker.best.normal @ normal) >= float(marker.other.normal @ normal) else 1
+    return replace(marker, chosen=chosen)
+
+
+def _in_plane_deg(R_CW: np.ndarray, R_CS: np.ndarray) -> float:
+    """Rotation of S about its own normal relative to W: a marker mounted turned (90, 180...)."""
+    R_WS = R_CW.T @ R_CS
+    return math.degrees(math.atan2(R_WS[1, 0], R_WS[0, 0]))
+
+
+def _rot_z(theta_rad: float) -> np.ndarray:
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _joint_starts(jacket: MarkerPose, topside: MarkerPose, turn: np.ndarray) -> list[np.ndarray]:
     """Initial (rvec, t_CW, d) for every IPPE candidate orientation of either marker."""
     d0 = relative_position(jacket.pose.R, jacket.pose.t, topside.pose.t)
     starts = []
     for marker in (jacket, topside):
         for cand in (marker.best, marker.other):
-            rvec = cv2.Rodrigues(cand.R)[0].reshape(3)
-            t0 = cand.t if marker is jacket else cand.t - cand.R @ d0
+            R_W = cand.R if marker is jacket else cand.R @ turn.T
+            rvec = cv2.Rodrigues(R_W)[0].reshape(3)
+            t0 = cand.t if marker is jacket else cand.t - R_W @ d0
             if not any(np.allclose(rvec, s[:3], atol=1e-9) for s in starts):
                 starts.append(np.concatenate([rvec, t0, d0]))
     return starts
+
+
+def _levenberg_marquardt(x: np.ndarray, residual_and_jacobian, iterations: int):
+    lam = 1e-3
+    r, J = residual_and_jacobian(x)
+    cost = float(r @ r)
+    for _ in range(iterations):
+        H = J.T @ J
+        step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), -(J.T @ r))
+        r_new, J_new = residual_and_jacobian(x + step)
+        cost_new = float(r_new @ r_new)
+        if cost_new < cost:
+            x, r, J, cost = x + step, r_new, J_new, cost_new
+            lam = max(lam / 10, 1e-9)
+            if np.max(np.abs(step)) < 1e-10:
+                break
+        else:
+            lam *= 10
+    return cost, x, J
 
 
 def solve_pair_joint(
@@ -197,17 +240,26 @@ def solve_pair_joint(
     topside: MarkerPose,
     K: np.ndarray,
     dist: np.ndarray,
+    prior_normal: np.ndarray | None = None,
     iterations: int = 12,
 ) -> PairSolution:
     """Both markers at once as parallel planes sharing one orientation (9 unknowns, 16 residuals).
 
-    Unknowns: R_CW (rvec), t_CW and d = W_t_S. The topside corners are R (X + d) + t. Started
-    from every IPPE candidate of both markers (Levenberg-Marquardt on cv2.projectPoints'
-    Jacobian): eight corners metres apart tell the mirrored orientations apart far better than
-    one marker's four. `resolved` says whether the best orientation beat every other clearly.
+    Unknowns: R_CW (rvec), t_CW and d = W_t_S; the topside corners are R (T X + d) + t, T the
+    topside marker's turn in its plane in whole quarter turns (a marker mounted rotated), taken
+    from the two separate poses. Sharing the orientation is the point: the jacket marker's roll,
+    multiplied by the lever arm h, is pinned by corners metres apart. Started from every IPPE
+    candidate of both markers (Levenberg-Marquardt on cv2.projectPoints' Jacobian), which also
+    tells the mirrored orientations apart far better than one marker's four corners. `resolved`
+    says whether the best orientation beat every mirrored rival clearly; when it did not, the
+    rival nearest to prior_normal is taken. Markers that are not parallel (the fit is far worse
+    than two separate poses: a bent plate, a marker mounted askew) fall back to the separate
+    solution.
     """
+    roll_deg = _in_plane_deg(jacket.pose.R, topside.pose.R)
+    turn = _rot_z(math.radians(90.0 * round(roll_deg / 90.0)))
     obj_w = marker_object_points(jacket.size_m)
-    obj_s = marker_object_points(topside.size_m)
+    obj_s = marker_object_points(topside.size_m) @ turn.T
     img = np.concatenate([jacket.corners_px, topside.corners_px]).reshape(-1)
 
     def residual_and_jacobian(x: np.ndarray):
@@ -218,43 +270,43 @@ def solve_pair_joint(
         Jd[8:] = J6[8:, 3:6] @ R
         return proj - img, np.hstack([J6, Jd])
 
-    solutions = []  # (cost, x, J)
-    for x in _joint_starts(jacket, topside):
-        lam = 1e-3
-        r, J = residual_and_jacobian(x)
-        cost = float(r @ r)
-        for _ in range(iterations):
-            H = J.T @ J
-            g = J.T @ r
-            step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), -g)
-            x_new = x + step
-            r_new, J_new = residual_and_jacobian(x_new)
-            cost_new = float(r_new @ r_new)
-            if cost_new < cost:
-                x, r, J, cost = x_new, r_new, J_new, cost_new
-                lam = max(lam / 10, 1e-9)
-                if np.max(np.abs(step)) < 1e-10:
-                    break
-            else:
-                lam *= 10
-        solutions.append((cost, x, J))
-    solutions.sort(key=lambda s: s[0])
-    best_cost, best_x, best_J = solutions[0]
-    R_CW = cv2.Rodrigues(best_x[:3])[0]
+    starts = _joint_starts(jacket, topside, turn)
+    solutions = sorted(
+        (_levenberg_marquardt(x, residual_and_jacobian, iterations) for x in starts),
+        key=lambda s: s[0],
+    )
+    best_cost = solutions[0][0]
+    normals = [cv2.Rodrigues(x[:3])[0][:, 2] for _, x, _ in solutions]
     rivals = [
         c
-        for c, x, _ in solutions[1:]
-        if angle_between_deg(cv2.Rodrigues(x[:3])[0][:, 2], R_CW[:, 2]) > RIVAL_ANGLE_DEG
+        for (c, _, _), n in zip(solutions[1:], normals[1:], strict=True)
+        if angle_between_deg(n, normals[0]) > RIVAL_ANGLE_DEG
     ]
     floor = 16 * CORNER_SIGMA_FLOOR_PX**2
     ratio = (min(rivals) / max(best_cost, floor)) if rivals else math.inf
-    rms_px = float(np.sqrt(best_cost / 16))
-    cov = corner_sigma_px(rms_px, 16, 9) ** 2 * np.linalg.pinv(best_J.T @ best_J)
+    resolved = ratio >= JOINT_COST_RATIO_CLEAR
+    pick = 0
+    if not resolved and prior_normal is not None:
+        limit = JOINT_COST_RATIO_CLEAR * max(best_cost, floor)
+        close = [i for i, s in enumerate(solutions) if s[0] <= limit]
+        pick = max(close, key=lambda i: float(normals[i] @ prior_normal))
+    cost, x, J = solutions[pick]
+    rms_px = float(np.sqrt(cost / 16))
+    R_CW = cv2.Rodrigues(x[:3])[0]
+    # The separate poses, each marker's candidate taken nearest to the joint orientation.
+    separate = solve_pair_separate(
+        _nearest(jacket, R_CW[:, 2]), _nearest(topside, R_CW[:, 2]), K, dist
+    )
+    if rms_px > NOT_PARALLEL_FACTOR * separate.reproj_px + NOT_PARALLEL_MARGIN_PX:
+        return replace(separate, roll_deg=roll_deg, resolved=resolved)
+    cov = corner_sigma_px(rms_px, 16, 9) ** 2 * np.linalg.pinv(J.T @ J)
     return PairSolution(
-        best_x[6:9].copy(),
+        x[6:9].copy(),
         cov[6:9, 6:9],
         rms_px,
         R_CW,
-        best_x[3:6].copy(),
-        resolved=ratio >= JOINT_COST_RATIO_CLEAR,
+        x[3:6].copy(),
+        resolved=resolved,
+        roll_deg=roll_deg,
+        joint=True,
     )
