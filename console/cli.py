@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sqlite3
 import sys
 import tempfile
 import time
@@ -11,8 +12,14 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
+import cv2
+
 from db.store import DB_ENV, DEFAULT_DB
 from worker import software_version
+from worker.calibration import CalibrationError
+from worker.measure import CORNERS, METHODS
+from worker.sim.scenarios import CAMERA_MODELS, SCENARIOS
+from worker.sources import SourceError
 
 EPILOG = f"""
 The store: the commands that read or write it (site import, calibrate) take --db PATH, else
@@ -115,11 +122,24 @@ def cmd_site_import(args: argparse.Namespace) -> int:
 # ---- calibrate --------------------------------------------------------------------------------
 
 
+def _positive(text: str) -> float:
+    """An argparse type: a finite number above zero."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: '{text}'") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be above zero, got {text}")
+    return value
+
+
 def _grid(text: str, what: str) -> tuple[int, int]:
     try:
         a, b = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"{what} must look like 9x6, got '{text}'") from None
+    if a < 2 or b < 2:
+        raise argparse.ArgumentTypeError(f"{what} needs at least 2x2, got '{text}'")
     return a, b
 
 
@@ -185,7 +205,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from worker.sim.bundle import render_bundle
-    from worker.sim.scenarios import SCENARIOS
 
     if args.name == "list":
         rows = {name: spec.description for name, spec in SCENARIOS.items()}
@@ -359,16 +378,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--charuco", metavar="SQXxSQY", help="use a ChArUco board of SQX x SQY squares"
     )
     cal.add_argument(
-        "--square-m", type=float, default=0.025, help="square side in metres (default 0.025)"
+        "--square-m", type=_positive, default=0.025, help="square side in metres (default 0.025)"
     )
-    cal.add_argument("--marker-m", type=float, default=0.02, help="ChArUco marker side in metres")
+    cal.add_argument(
+        "--marker-m", type=_positive, default=0.02, help="ChArUco marker side in metres"
+    )
     cal.add_argument(
         "--dictionary", default="DICT_6X6_250", help="ChArUco dictionary (default DICT_6X6_250)"
     )
     cal.add_argument("--fix-aspect-ratio", action="store_true", help="force fx = fy")
     cal.add_argument("--out", type=Path, help="also write the calibration JSON here")
-
-    from worker.sim.scenarios import SCENARIOS
 
     sim = add(
         "sim",
@@ -381,12 +400,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", type=Path, help="bundle folder to write")
     sim.add_argument(
         "--camera",
-        choices=("hd", "thesis"),
+        choices=tuple(CAMERA_MODELS),
         default="hd",
         help="1920x1080 or the thesis 936x594 camera",
     )
-    sim.add_argument("--fps", type=float, default=30.0, help="frame rate (default 30)")
-    sim.add_argument("--duration", type=float, help="truncate to this many seconds")
+    sim.add_argument("--fps", type=_positive, default=30.0, help="frame rate (default 30)")
+    sim.add_argument("--duration", type=_positive, help="truncate to this many seconds")
     sim.add_argument("--seed", type=int, default=0, help="random seed of the scene")
 
     rep = add(
@@ -400,7 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", required=True, type=Path, help="offsets CSV to write")
     rep.add_argument(
         "--method",
-        choices=("joint", "marker"),
+        choices=METHODS,
         default="joint",
         help="joint: both markers solved as parallel planes (default); marker: the thesis method",
     )
@@ -409,7 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument(
         "--corners",
-        choices=("edges", "subpix"),
+        choices=CORNERS,
         default="edges",
         help="edges: corners from the four fitted marker edges (default); subpix: ArUco's own",
     )
@@ -434,11 +453,13 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--scenario", default="c2-p5", help="scenario (default c2-p5)")
     demo.add_argument(
         "--camera",
-        choices=("hd", "thesis"),
+        choices=tuple(CAMERA_MODELS),
         default="thesis",
         help="camera model: the thesis 936x594 camera (default) or 1920x1080",
     )
-    demo.add_argument("--duration", type=float, default=8.0, help="seconds to render (default 8)")
+    demo.add_argument(
+        "--duration", type=_positive, default=8.0, help="seconds to render (default 8)"
+    )
     demo.add_argument("--out", type=Path, help="working folder (default: a new temporary one)")
 
     ms = add(
@@ -447,11 +468,13 @@ def build_parser() -> argparse.ArgumentParser:
         "expected marker size in pixels (thesis eq. 4.1)",
         "h_px = h_m f_mm / (l_m s_mm) s_px: the marker's size in the image for a lens and sensor.",
     )
-    ms.add_argument("--marker-m", type=float, default=1.0, help="marker side (m, default 1.0)")
-    ms.add_argument("--focal-mm", type=float, required=True, help="lens focal length (mm)")
-    ms.add_argument("--distance-m", type=float, required=True, help="distance to the marker (m)")
-    ms.add_argument("--sensor-mm", type=float, required=True, help="sensor height (mm)")
-    ms.add_argument("--sensor-px", type=float, required=True, help="image height (px)")
+    ms.add_argument("--marker-m", type=_positive, default=1.0, help="marker side (m, default 1.0)")
+    ms.add_argument("--focal-mm", type=_positive, required=True, help="lens focal length (mm)")
+    ms.add_argument(
+        "--distance-m", type=_positive, required=True, help="distance to the marker (m)"
+    )
+    ms.add_argument("--sensor-mm", type=_positive, required=True, help="sensor height (mm)")
+    ms.add_argument("--sensor-px", type=_positive, required=True, help="image height (px)")
     return p
 
 
@@ -462,6 +485,18 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except UserError as exc:
         print(f"topside {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except sqlite3.Error as exc:
+        where = getattr(args, "db", None) or "the store"
+        print(
+            f"topside {args.command}: {where}: not a usable SQLite store ({exc}); "
+            "name another with --db or $TOPSIDE_DB",
+            file=sys.stderr,
+        )
+        return 2
+    except (CalibrationError, SourceError, cv2.error, OSError) as exc:
+        text = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+        print(f"topside {args.command}: {text}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -46,6 +46,7 @@ OFFSET_COLUMNS = (
 )
 TRUTH_COLUMNS = ("t_s", "frame", "cone", "dx_m", "dy_m", "dz_m")
 MAX_LAG_FRAMES = 15
+MIN_VARIANCE_M2 = 1e-12  # a row claiming zero uncertainty must not make the fusion singular
 
 
 class EvalError(ValueError):
@@ -143,6 +144,10 @@ class Evaluation:
     overall_avail_pct: float
 
     def to_json(self) -> dict:
+        """As JSON-ready data; numbers that do not exist (no samples) are null, not NaN."""
+        return _no_nan(self._json())
+
+    def _json(self) -> dict:
         return {
             "per_camera": [asdict(s) for s in self.per_camera],
             "per_cone": [asdict(s) for s in self.per_cone],
@@ -152,6 +157,16 @@ class Evaluation:
                 "avail_pct": self.overall_avail_pct,
             },
         }
+
+
+def _no_nan(o):
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, dict):
+        return {k: _no_nan(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_no_nan(v) for v in o]
+    return o
 
 
 def evaluate(offsets_path: Path, truth_path: Path) -> Evaluation:
@@ -173,7 +188,8 @@ def evaluate(offsets_path: Path, truth_path: Path) -> Evaluation:
         x = np.array([_float(r, k, offsets_path, i) for k in ("dx_m", "dy_m", "dz_m")])
         s = [_float(r, k, offsets_path, i) for k in ("sx_m", "sy_m", "sz_m")]
         cxy, cxz, cyz = (_float(r, k, offsets_path, i) for k in ("cxy_m2", "cxz_m2", "cyz_m2"))
-        C = np.array([[s[0] ** 2, cxy, cxz], [cxy, s[1] ** 2, cyz], [cxz, cyz, s[2] ** 2]])
+        v = [max(si**2, MIN_VARIANCE_M2) for si in s]
+        C = np.array([[v[0], cxy, cxz], [cxy, v[1], cyz], [cxz, cyz, v[2]]])
         per_frame[(r["cone"], f)].append((x, C))
         local[(r["cone"], r["camera"])][f] = np.array(
             [_float(r, k, offsets_path, i) for k in ("lx_m", "ly_m", "lz_m")]
@@ -215,13 +231,13 @@ def evaluate(offsets_path: Path, truth_path: Path) -> Evaluation:
             per_cone.append(st)
             all_abs += [abs(v[k] - truth[cone][f][k]) for f, v in fused.items() if f in truth[cone]]
         avail.append(100.0 * sum(1 for f in fused if f in truth[cone]) / len(truth[cone]))
-    monitored = [a for a, c in zip(avail, sorted(truth), strict=True) if c in {k[0] for k in local}]
+    # Every cone with truth is a monitored cone: one never measured counts as 0 % available.
     return Evaluation(
         per_camera=per_camera,
         per_cone=per_cone,
         overall_mae_m=float(np.mean(all_abs)) if all_abs else math.nan,
         overall_max_m=float(np.max(all_abs)) if all_abs else math.nan,
-        overall_avail_pct=float(np.mean(monitored)) if monitored else 0.0,
+        overall_avail_pct=float(np.mean(avail)),
     )
 
 

@@ -104,8 +104,8 @@ def replay(
             calib = Calibration.load(path)
         except CalibrationError as exc:
             raise ReplayError(f"camera {cam.id}: {exc}") from None
-        source = open_source(cam.source, site.path.parent)
         try:
+            source = open_source(cam.source, site.path.parent)
             total = source.frame_count()
         except SourceError as exc:
             raise ReplayError(f"camera {cam.id}: {exc}") from None

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import cv2
 
+from worker.calibration import Calibration, CalibrationError
+
 MAX_SITE_BYTES = 1_000_000
 AXES = ("x", "y", "z")
 
@@ -203,7 +205,16 @@ _POSE_FIELDS = {
     "pitch_deg": float,
     "roll_deg": float,
 }
-_OPTIONAL = {"tolerance_m", "calibration", "pairs", "singles", "pose", "pitch_deg", "roll_deg"}
+_OPTIONAL = {
+    "tolerance_m",
+    "calibration",
+    "pairs",
+    "singles",
+    "pose",
+    "pitch_deg",
+    "roll_deg",
+    "dictionary",
+}
 
 
 class _Reader:
@@ -216,21 +227,41 @@ class _Reader:
         line = self.where.line(table, index, key)
         self.problems.append(Problem(self.file, line, label, message))
 
-    def fields(self, table: str, index: int, raw: object, spec: dict[str, type]) -> dict | None:
-        """Type-checks one table entry against spec; None when it is unusable."""
-        label = f"{table}[{index}]" if table not in ("site", "pose") else table
+    def fields(
+        self,
+        table: str,
+        index: int,
+        raw: object,
+        spec: dict[str, type],
+        inline: tuple[str, int, str] | None = None,
+    ) -> dict | None:
+        """Type-checks one table entry against spec; None when it is unusable.
+
+        inline: (table, index, key) of an inline table such as a camera's `pose = { ... }`,
+        whose problems are reported at that key's line and under that key's name.
+        """
+        label = f"{table}[{index}]" if table != "site" else table
+        if inline is not None:
+            label = f"{inline[0]}[{inline[1]}].{inline[2]}"
+
+        def say(key: str | None, field_label: str, message: str) -> None:
+            if inline is not None:
+                self.problem(inline[0], inline[1], inline[2], field_label, message)
+            else:
+                self.problem(table, index, key, field_label, message)
+
         if not isinstance(raw, dict):
-            self.problem(table, index, None, label, f"must be a table, not {type(raw).__name__}")
+            say(None, label, f"must be a table, not {type(raw).__name__}")
             return None
         out: dict = {}
         for key in raw:
             if key not in spec:
                 known = ", ".join(spec)
-                self.problem(table, index, key, f"{label}.{key}", f"unknown field (known: {known})")
+                say(key, f"{label}.{key}", f"unknown field (known: {known})")
         for key, kind in spec.items():
             if key not in raw:
                 if key not in _OPTIONAL:
-                    self.problem(table, index, None, f"{label}.{key}", "missing")
+                    say(None, f"{label}.{key}", "missing")
                 continue
             value = raw[key]
             ok = isinstance(value, kind) and not isinstance(value, bool)
@@ -239,9 +270,7 @@ class _Reader:
             if kind is float and ok and not math.isfinite(value):
                 ok = False
             if not ok:
-                self.problem(
-                    table, index, key, f"{label}.{key}", f"must be {kind.__name__}, got {value!r}"
-                )
+                say(key, f"{label}.{key}", f"must be {kind.__name__}, got {value!r}")
                 continue
             out[key] = value
         return out
@@ -388,6 +417,11 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
             cpath = Path(calib) if Path(calib).is_absolute() else path.parent / calib
             if not cpath.is_file():
                 r.problem("camera", i, "calibration", f"{label}.calibration", f"no file {cpath}")
+            else:
+                try:
+                    Calibration.load(cpath)
+                except CalibrationError as exc:
+                    r.problem("camera", i, "calibration", f"{label}.calibration", str(exc))
         for key in ("pairs", "singles", "axes"):
             if key in e and not all(isinstance(v, str) for v in e[key]):
                 r.problem("camera", i, key, f"{label}.{key}", "must be a list of names (strings)")
@@ -413,7 +447,7 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
             )
         pose = None
         if "pose" in e:
-            p = r.fields("pose", 0, e["pose"], _POSE_FIELDS)
+            p = r.fields("pose", 0, e["pose"], _POSE_FIELDS, inline=("camera", i, "pose"))
             if p is not None and all(k in p for k in ("x_m", "y_m", "z_m", "yaw_deg")):
                 pose = CameraPose(**p)
         if e.get("singles") and pose is None:

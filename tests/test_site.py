@@ -185,3 +185,24 @@ def test_any_damaged_site_file_gives_site_errors_not_crashes(tmp_path):
                 assert re.match(r".+:\d+: \S+: .+", str(p)), str(p)
 
     check()
+
+
+def test_pose_problems_name_the_camera_and_line(tmp_path):
+    text = example_text().replace("pitch_deg = 10.0", 'pitch_deg = "ten"')
+    out = problems(write_site(tmp_path, text))
+    line = line_of(text, 'pitch_deg = "ten"')
+    assert out == [
+        f"{tmp_path}/site.toml:{line}: camera[2].pose.pitch_deg: must be float, got 'ten'"
+    ]
+
+
+def test_dictionary_defaults_to_aruco_mip_36h12(tmp_path):
+    text = example_text().replace('dictionary = "DICT_ARUCO_MIP_36h12"', "")
+    assert parse_site(write_site(tmp_path, text)).dictionary == "DICT_ARUCO_MIP_36h12"
+
+
+def test_a_malformed_calibration_file_is_a_site_problem(tmp_path):
+    path = write_site(tmp_path, example_text())
+    (tmp_path / "calib" / "cam2.json").write_text('{"K": "no"}')
+    out = problems(path)
+    assert len(out) == 1 and "camera[1].calibration" in out[0] and "cam2.json" in out[0]
