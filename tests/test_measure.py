@@ -79,3 +79,29 @@ def test_bad_frames_are_clear_errors():
         measurer.measure(np.zeros((240, 320, 3), np.uint8), 0.0, 8)
     with pytest.raises(ValueError, match="unknown method"):
         CameraMeasurer(SITE, SITE.cameras[0], CALIB, method="average")
+
+
+def test_a_prior_expires_and_is_not_renewed_by_its_own_choices():
+    """A normal remembered from a clear frame guides ambiguous frames for PRIOR_FRAMES, then
+    expires: a choice made by the prior does not renew it (a wrong prior cannot live on)."""
+    import math
+
+    import cv2
+
+    from worker.detect import Detection
+    from worker.geometry import marker_object_points
+    from worker.measure import PRIOR_FRAMES
+
+    measurer = CameraMeasurer(SITE, SITE.cameras[0], CALIB)
+    a = math.radians(8.0)
+    R = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]) @ np.array(
+        [[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]]
+    )
+    img, _ = cv2.projectPoints(
+        marker_object_points(0.6), cv2.Rodrigues(R)[0], np.array([0.0, 0.0, 12.0]), K, np.zeros(5)
+    )
+    det = Detection(1, img.reshape(4, 2))  # 40 px, near face-on, no noise: ambiguous
+    measurer._prior[1] = (0, -R[:, 2])  # a wrong prior, remembered at frame 0
+    reasons = [measurer._solve(det, 0.6, frame, None).reason for frame in range(1, 61)]
+    assert set(reasons[:PRIOR_FRAMES]) == {"prior"}
+    assert "prior" not in reasons[PRIOR_FRAMES:]

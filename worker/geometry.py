@@ -105,11 +105,6 @@ def marker_object_points(size_m: float) -> np.ndarray:
     return np.array([[-a, a, 0.0], [a, a, 0.0], [a, -a, 0.0], [-a, -a, 0.0]])
 
 
-def marker_normal_in_camera(R_CM: np.ndarray) -> np.ndarray:
-    """A marker's face normal (its z axis) in camera coordinates."""
-    return np.asarray(R_CM)[:, 2]
-
-
 def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)

@@ -68,10 +68,6 @@ class MarkerPose:
         return self.best if self.chosen == 0 else self.other
 
     @property
-    def ratio(self) -> float:
-        return self.other.reproj_px / max(self.best.reproj_px, 1e-9)
-
-    @property
     def area_px2(self) -> float:
         return float(cv2.contourArea(self.corners_px.astype(np.float32)))
 
