@@ -13,7 +13,7 @@ from worker.sim.render import CameraRenderer, MarkerSpec, Pose
 
 K = np.array([[900.0, 0.0, 320.0], [0.0, 900.0, 240.0], [0.0, 0.0, 1.0]])
 DIST = np.array([-0.05, 0.01, 0.0, 0.0, 0.0])
-POSE = CameraPose(x_m=2.0, y_m=-12.0, z_m=4.0, yaw_deg=10.0, pitch_deg=8.0)
+POSE = CameraPose(x_m=2.0, y_m=-12.0, z_m=4.0, yaw_deg=10.0, pitch_deg=8.0, roll_deg=3.0)
 
 
 def hanging_marker(t_s: float) -> Pose:
@@ -54,15 +54,14 @@ def test_single_marker_position_in_vessel_axes():
         assert [s.single for s in result.singles] == ["model"]
         errors.append(result.singles[0].position_m - hanging_marker(float(t_s)).position_m)
     errors = np.array(errors)
-    # Depth (mostly vessel y here) is the poor axis of one camera; across it, millimetres. The
-    # 0.5 m marker is 45 px wide: SUBPIX corners sit ~0.15 px inside the true ones, so the range
-    # reads about 0.5 % long (~5 cm at 10 m).
+    # Depth (mostly vessel y here) is the poor axis of one camera. The marker is 45 px wide;
+    # with edge-fitted corners the range is unbiased (SUBPIX corners read it ~5 cm long).
     view = R_VC[:, 2]
     along = errors @ view
     across = errors - np.outer(along, view)
-    assert np.abs(across).max() < 0.01
-    assert np.abs(along).max() < 0.15
-    assert abs(along.mean()) < 0.08
+    assert np.abs(across).max() < 0.005
+    assert np.abs(along).max() < 0.03
+    assert abs(along.mean()) < 0.01
 
 
 def test_replay_writes_single_marker_positions(tmp_path):
