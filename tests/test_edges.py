@@ -70,3 +70,30 @@ def test_edge_refinement_falls_back_when_there_is_no_edge():
     corners = np.array([[50.0, 50.0], [150.0, 50.0], [150.0, 150.0], [50.0, 150.0]])
     K = np.array([[300.0, 0, 100], [0, 300.0, 100], [0, 0, 1]])
     assert np.array_equal(refine_corners(flat, corners, K, np.zeros(5)), corners)
+
+
+def test_something_dark_along_part_of_an_edge_is_left_out_of_the_fit():
+    """A cable or a shadow across the white margin along a third of one edge: those edge
+    points are dropped, the line comes from the rest, the corners stay better than SUBPIX."""
+    model = scaled_hd(960, 540)
+    spec = SCENARIOS["c1-p6"]
+    cam = next(c for c in spec.layout.cameras if c.id == "stern-a1")
+    renderer = build_renderer(spec.layout, cam, spec.trajectory(), model, seed=4)
+    K, dist = model.intrinsics(cam)
+    image = renderer.render(0.0)
+    expected = renderer.marker_corners_px(0.0)
+    marker_id = min(expected)
+    tl, tr = expected[marker_id][0], expected[marker_id][1]
+    side = float(np.linalg.norm(tr - tl))
+    # A dark bar just above the top edge, over its left third, inside the one-module margin.
+    x0, x1 = int(tl[0] + 0.15 * side), int(tl[0] + 0.45 * side)
+    y = round(float(tl[1]))
+    cv2.rectangle(image, (x0, y - int(side / 8 * 0.6)), (x1, y - 2), (40, 40, 40), -1)
+    gray = to_gray(image)
+    det = next(d for d in detect(make_detector(refine="subpix"), gray) if d.marker_id == marker_id)
+    refined = refine_corners(gray, det.corners_px, K, dist)
+    true = expected[marker_id]
+    sub_err = np.linalg.norm(det.corners_px - true, axis=1)
+    edge_err = np.linalg.norm(refined - true, axis=1)
+    assert edge_err.max() < 0.15, edge_err
+    assert edge_err.mean() < sub_err.mean()
