@@ -85,15 +85,17 @@ def test_something_dark_along_part_of_an_edge_is_left_out_of_the_fit():
     marker_id = min(expected)
     tl, tr = expected[marker_id][0], expected[marker_id][1]
     side = float(np.linalg.norm(tr - tl))
-    # A dark bar just above the top edge, over its left third, inside the one-module margin.
+    # A grey bar just above the top edge, over its left third, inside the one-module margin.
     x0, x1 = int(tl[0] + 0.15 * side), int(tl[0] + 0.45 * side)
     y = round(float(tl[1]))
-    cv2.rectangle(image, (x0, y - int(side / 8 * 0.6)), (x1, y - 2), (40, 40, 40), -1)
+    cv2.rectangle(
+        image, (x0, y - int(side / 8 * 0.7)), (x1, y - int(side / 8 * 0.3)), (120, 120, 120), -1
+    )
     gray = to_gray(image)
     det = next(d for d in detect(make_detector(refine="subpix"), gray) if d.marker_id == marker_id)
     refined = refine_corners(gray, det.corners_px, K, dist)
     true = expected[marker_id]
     sub_err = np.linalg.norm(det.corners_px - true, axis=1)
     edge_err = np.linalg.norm(refined - true, axis=1)
-    assert edge_err.max() < 0.15, edge_err
+    assert edge_err.max() < 0.09, edge_err  # 0.065 px measured; 0.116 without dropping
     assert edge_err.mean() < sub_err.mean()
