@@ -215,6 +215,37 @@ def load_json(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
+def calibration_entry(
+    title: str,
+    images: int,
+    report: CalibrationReport,
+    elapsed_s: float,
+    opencv5: dict[str, float],
+    opencv5_label: str,
+    published: dict,
+    published_label: str,
+) -> dict:
+    """One calibration set: ours, OpenCV 5.0's recorded run and the published values."""
+    return {
+        "title": title,
+        "images": images,
+        "views_used": len(report.used),
+        "missing_board": report.missing_board,
+        "coverage": report.coverage,
+        "warnings": report.warnings,
+        "seconds": elapsed_s,
+        "ours": report_values(report),
+        "opencv5": opencv5,
+        "opencv5_label": opencv5_label,
+        "published": calib_values(
+            published["camera_matrix"],
+            published["distortion_coefficients_k1_k2_p1_p2_k3"],
+            published["avg_reprojection_error_px"],
+        ),
+        "published_label": published_label,
+    }
+
+
 def run_calibration() -> dict:
     real = shared_folder()
     out = {}
@@ -229,26 +260,16 @@ def run_calibration() -> dict:
     cv5 = load_json(folder / "opencv5_run_chessboard.json")["sample_cpp_style"]
     cv5_run = cv5["calib_fix_aspect_ratio_like_left_intrinsics_yml"]
     pub = load_json(folder / "expected_chessboard_calibration.json")["published_calibration"]
-    out["chessboard"] = {
-        "title": "chessboard 9x6, 0.025 m, CALIB_FIX_ASPECT_RATIO, left*.jpg",
-        "images": len(paths),
-        "views_used": len(report.used),
-        "missing_board": report.missing_board,
-        "coverage": report.coverage,
-        "warnings": report.warnings,
-        "seconds": elapsed,
-        "ours": report_values(report),
-        "opencv5": calib_values(
-            cv5_run["camera_matrix"], cv5_run["dist_coeffs"], cv5_run["rms_returned"]
-        ),
-        "opencv5_label": "OpenCV 5.0 run (flags 2)",
-        "published": calib_values(
-            pub["camera_matrix"],
-            pub["distortion_coefficients_k1_k2_p1_p2_k3"],
-            pub["avg_reprojection_error_px"],
-        ),
-        "published_label": "left_intrinsics.yml",
-    }
+    out["chessboard"] = calibration_entry(
+        "chessboard 9x6, 0.025 m, CALIB_FIX_ASPECT_RATIO, left*.jpg",
+        len(paths),
+        report,
+        elapsed,
+        calib_values(cv5_run["camera_matrix"], cv5_run["dist_coeffs"], cv5_run["rms_returned"]),
+        "OpenCV 5.0 run (flags 2)",
+        pub,
+        "left_intrinsics.yml",
+    )
 
     folder = real / "charuco_calib"
     paths = sorted(folder.glob("img_0*.jpg"))
@@ -259,24 +280,16 @@ def run_calibration() -> dict:
     elapsed = time.perf_counter() - t0
     cv5_run = load_json(folder / "opencv5_run_charuco.json")["calibration_img_00_03"]
     pub = load_json(folder / "expected_charuco_calibration.json")["published_calibration"]
-    out["charuco"] = {
-        "title": "ChArUco 5x7, 0.04/0.02 m, DICT_6X6_250, img_0*.jpg, flags 0",
-        "images": len(paths),
-        "views_used": len(report.used),
-        "missing_board": report.missing_board,
-        "coverage": report.coverage,
-        "warnings": report.warnings,
-        "seconds": elapsed,
-        "ours": report_values(report),
-        "opencv5": calib_values(cv5_run["camera_matrix"], cv5_run["dist_coeffs"], cv5_run["rms"]),
-        "opencv5_label": "OpenCV 5.0 run",
-        "published": calib_values(
-            pub["camera_matrix"],
-            pub["distortion_coefficients_k1_k2_p1_p2_k3"],
-            pub["avg_reprojection_error_px"],
-        ),
-        "published_label": "tutorial_camera_charuco.yml",
-    }
+    out["charuco"] = calibration_entry(
+        "ChArUco 5x7, 0.04/0.02 m, DICT_6X6_250, img_0*.jpg, flags 0",
+        len(paths),
+        report,
+        elapsed,
+        calib_values(cv5_run["camera_matrix"], cv5_run["dist_coeffs"], cv5_run["rms"]),
+        "OpenCV 5.0 run",
+        pub,
+        "tutorial_camera_charuco.yml",
+    )
     return out
 
 

@@ -1,18 +1,8 @@
 """Bad arguments and bad files give one line on stderr that says what to do, never a traceback."""
 
-import subprocess
-import sys
-
 import pytest
 
-
-def topside(*args, cwd=None) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "console.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-    )
+from tests.cli import topside
 
 
 @pytest.mark.parametrize(

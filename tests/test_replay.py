@@ -3,12 +3,12 @@
 import csv
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from console.evaluate import evaluate
+from tests.cli import topside
 from worker.sim.bundle import render_bundle
 
 FRAMES = 12
@@ -18,15 +18,6 @@ FRAMES = 12
 def bundle(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("bundle") / "c2-p5"
     return render_bundle("c2-p5", out, camera="thesis", duration_s=FRAMES / 30)
-
-
-def topside(*args, cwd=None) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "console.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-    )
 
 
 def read_rows(path: Path) -> list[dict]:

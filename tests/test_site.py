@@ -1,8 +1,6 @@
 """The site file: the documented example parses; every problem is reported with line and field."""
 
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +8,7 @@ import pytest
 
 from db.site import SiteError, parse_site
 from db.store import import_site, latest_calibration, open_store
+from tests.cli import topside
 from worker.calibration import Calibration
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "site.md"
@@ -119,33 +118,18 @@ def test_import_stores_site_and_calibrations(tmp_path):
     assert (calib.width_px, calib.height_px) == (1920, 1080)
 
 
-def run_topside(*args: str, env_db: Path | None = None) -> subprocess.CompletedProcess:
-    env = None
-    if env_db is not None:
-        import os
-
-        env = {**os.environ, "TOPSIDE_DB": str(env_db)}
-    return subprocess.run(
-        [sys.executable, "-m", "console.cli", *args],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=Path(__file__).resolve().parents[1],
-    )
-
-
 def test_cli_site_check_and_import(tmp_path):
     good = write_site(tmp_path, example_text())
-    r = run_topside("site", "check", str(good))
+    r = topside("site", "check", str(good))
     assert r.returncode == 0 and "OK" in r.stdout
     db = tmp_path / "env.sqlite"
-    r = run_topside("site", "import", str(good), env_db=db)
+    r = topside("site", "import", good, env={"TOPSIDE_DB": str(db)})
     assert r.returncode == 0, r.stderr
     assert db.exists()
     bad = tmp_path / "bad"
     bad.mkdir()
     path = write_site(bad, example_text().replace("jacket_marker = 3", "jacket_marker = 1"))
-    r = run_topside("site", "import", str(path), "--db", str(tmp_path / "other.sqlite"))
+    r = topside("site", "import", str(path), "--db", str(tmp_path / "other.sqlite"))
     assert r.returncode == 1
     assert "marker id 1 used twice" in r.stderr and "nothing imported" in r.stderr
 
