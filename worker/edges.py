@@ -139,6 +139,6 @@ def refine_detection(
 ) -> Detection:
     """The detection with edge-fitted corners, marked refined; unchanged when refining fails."""
     corners = refine_corners(gray, det.corners_px, K, dist, module_count)
-    if corners is det.corners_px or np.array_equal(corners, det.corners_px):
+    if np.array_equal(corners, det.corners_px):
         return det
     return Detection(det.marker_id, corners, refined=True)

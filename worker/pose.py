@@ -15,7 +15,12 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from worker.geometry import angle_between_deg, marker_object_points, relative_position
+from worker.geometry import (
+    angle_between_deg,
+    marker_object_points,
+    relative_position,
+    yaw_matrix,
+)
 
 # The image rules the second IPPE solution out when its RMS error is both this many times and this
 # many px worse than the first. The margin in px matters: on small markers both errors are tiny and
@@ -108,10 +113,13 @@ def choose(best: Candidate, other: Candidate, prior_normal: np.ndarray | None) -
     if ratio >= RATIO_CLEAR and other.reproj_px - best.reproj_px >= CLEAR_MARGIN_PX:
         return 0, "clear"
     if prior_normal is not None:
-        d_best = float(np.dot(best.normal, prior_normal))
-        d_other = float(np.dot(other.normal, prior_normal))
-        return (0 if d_best >= d_other else 1), "prior"
+        return _nearer(best, other, prior_normal), "prior"
     return 0, "unresolved"
+
+
+def _nearer(best: Candidate, other: Candidate, normal: np.ndarray) -> int:
+    """0 or 1: which candidate's normal is nearer to the given one."""
+    return 0 if float(best.normal @ normal) >= float(other.normal @ normal) else 1
 
 
 def solve_marker(
@@ -183,19 +191,13 @@ def solve_pair_separate(
 
 def _nearest(marker: MarkerPose, normal: np.ndarray) -> MarkerPose:
     """The marker with its IPPE candidate nearest to a normal chosen."""
-    chosen = 0 if float(marker.best.normal @ normal) >= float(marker.other.normal @ normal) else 1
-    return replace(marker, chosen=chosen)
+    return replace(marker, chosen=_nearer(marker.best, marker.other, normal))
 
 
 def _in_plane_deg(R_CW: np.ndarray, R_CS: np.ndarray) -> float:
     """Rotation of S about its own normal relative to W: a marker mounted turned (90, 180...)."""
     R_WS = R_CW.T @ R_CS
     return math.degrees(math.atan2(R_WS[1, 0], R_WS[0, 0]))
-
-
-def _rot_z(theta_rad: float) -> np.ndarray:
-    c, s = math.cos(theta_rad), math.sin(theta_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _joint_starts(jacket: MarkerPose, topside: MarkerPose, turn: np.ndarray) -> list[np.ndarray]:
@@ -253,7 +255,7 @@ def solve_pair_joint(
     solution.
     """
     roll_deg = _in_plane_deg(jacket.pose.R, topside.pose.R)
-    turn = _rot_z(math.radians(90.0 * round(roll_deg / 90.0)))
+    turn = yaw_matrix(90.0 * round(roll_deg / 90.0))  # about the marker's own normal (z)
     obj_w = marker_object_points(jacket.size_m)
     obj_s = marker_object_points(topside.size_m) @ turn.T
     img = np.concatenate([jacket.corners_px, topside.corners_px]).reshape(-1)
@@ -289,12 +291,12 @@ def solve_pair_joint(
     cost, x, J = solutions[pick]
     rms_px = float(np.sqrt(cost / 16))
     R_CW = cv2.Rodrigues(x[:3])[0]
-    # The separate poses, each marker's candidate taken nearest to the joint orientation.
-    separate = solve_pair_separate(
-        _nearest(jacket, R_CW[:, 2]), _nearest(topside, R_CW[:, 2]), K, dist
-    )
-    if rms_px > NOT_PARALLEL_FACTOR * separate.reproj_px + NOT_PARALLEL_MARGIN_PX:
-        return replace(separate, roll_deg=roll_deg, resolved=resolved)
+    # The separate poses, each marker's candidate taken nearest to the joint orientation; their
+    # full solution (a numeric Jacobian for its covariance) only when they are used.
+    w, s = _nearest(jacket, R_CW[:, 2]), _nearest(topside, R_CW[:, 2])
+    separate_rms_px = float(np.sqrt(np.mean(np.square([w.pose.reproj_px, s.pose.reproj_px]))))
+    if rms_px > NOT_PARALLEL_FACTOR * separate_rms_px + NOT_PARALLEL_MARGIN_PX:
+        return replace(solve_pair_separate(w, s, K, dist), roll_deg=roll_deg, resolved=resolved)
     cov = corner_sigma_px(rms_px, 16, 9) ** 2 * np.linalg.pinv(J.T @ J)
     return PairSolution(
         x[6:9].copy(),
