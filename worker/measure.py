@@ -106,6 +106,7 @@ class CameraMeasurer:
         self.expected_ids |= {s.marker for s in self.singles}
         self.site_ids = {m for p in site.pairs for m in (p.jacket_marker, p.topside_marker)}
         self.site_ids |= {s.marker for s in site.singles}  # every id the site knows
+        self.foreign_ids = self.site_ids - self.expected_ids  # other cameras' markers
         self._prior: dict[int, tuple[int, np.ndarray]] = {}  # id -> (frame, normal)
 
     def _prior_normal(self, marker_id: int, frame: int) -> np.ndarray | None:
@@ -143,7 +144,7 @@ class CameraMeasurer:
         result = FrameResult(frame, t_s, detections)
         result.duplicate_ids = sorted(i for i, ds in by_id.items() if len(ds) > 1)
         result.unknown_ids = sorted(i for i in by_id if i not in self.site_ids)
-        result.foreign_ids = sorted(i for i in by_id if i in self.site_ids - self.expected_ids)
+        result.foreign_ids = sorted(i for i in by_id if i in self.foreign_ids)
         unique = {i: ds[0] for i, ds in by_id.items() if len(ds) == 1}
         for pair in self.pairs:
             dw, ds = unique.get(pair.jacket_marker), unique.get(pair.topside_marker)

@@ -163,6 +163,11 @@ def _marker_cov(obj: np.ndarray, cand: Candidate, K, dist, sigma_px: float) -> n
     return sigma_px**2 * np.linalg.pinv(J.T @ J)
 
 
+def _separate_rms_px(jacket: MarkerPose, topside: MarkerPose) -> float:
+    """RMS reprojection error over the eight corners of two separately posed markers."""
+    return float(np.sqrt(np.mean(np.square([jacket.pose.reproj_px, topside.pose.reproj_px]))))
+
+
 def solve_pair_separate(
     jacket: MarkerPose, topside: MarkerPose, K: np.ndarray, dist: np.ndarray
 ) -> PairSolution:
@@ -170,7 +175,7 @@ def solve_pair_separate(
     w, s = jacket.pose, topside.pose
     w_t_s = relative_position(w.R, w.t, s.t)
     obj_w, obj_s = marker_object_points(jacket.size_m), marker_object_points(topside.size_m)
-    rms_px = float(np.sqrt(np.mean(np.square([w.reproj_px, s.reproj_px]))))
+    rms_px = _separate_rms_px(jacket, topside)
     sigma_px = corner_sigma_px(rms_px, 16, 12)
     cov = np.zeros((12, 12))
     cov[:6, :6] = _marker_cov(obj_w, w, K, dist, sigma_px)
@@ -294,8 +299,7 @@ def solve_pair_joint(
     # The separate poses, each marker's candidate taken nearest to the joint orientation; their
     # full solution (a numeric Jacobian for its covariance) only when they are used.
     w, s = _nearest(jacket, R_CW[:, 2]), _nearest(topside, R_CW[:, 2])
-    separate_rms_px = float(np.sqrt(np.mean(np.square([w.pose.reproj_px, s.pose.reproj_px]))))
-    if rms_px > NOT_PARALLEL_FACTOR * separate_rms_px + NOT_PARALLEL_MARGIN_PX:
+    if rms_px > NOT_PARALLEL_FACTOR * _separate_rms_px(w, s) + NOT_PARALLEL_MARGIN_PX:
         return replace(solve_pair_separate(w, s, K, dist), roll_deg=roll_deg, resolved=resolved)
     cov = corner_sigma_px(rms_px, 16, 9) ** 2 * np.linalg.pinv(J.T @ J)
     return PairSolution(
