@@ -40,6 +40,28 @@ class Pair:
     topside_marker: int
     marker_size_m: float
     h_m: float
+    # A target may be a board of rows x cols markers (ids counting up from the first, row by
+    # row from the top left), board_gap_m apart; 1 x 1 is a single marker. h_m is then between
+    # the board centres.
+    board_rows: int = 1
+    board_cols: int = 1
+    board_gap_m: float = 0.0
+
+    @property
+    def board_size(self) -> int:
+        return self.board_rows * self.board_cols
+
+    @property
+    def jacket_ids(self) -> tuple[int, ...]:
+        return tuple(range(self.jacket_marker, self.jacket_marker + self.board_size))
+
+    @property
+    def topside_ids(self) -> tuple[int, ...]:
+        return tuple(range(self.topside_marker, self.topside_marker + self.board_size))
+
+    @property
+    def marker_ids(self) -> tuple[int, ...]:
+        return self.jacket_ids + self.topside_ids
 
 
 @dataclass(frozen=True)
@@ -185,6 +207,9 @@ _PAIR_FIELDS = {
     "topside_marker": int,
     "marker_size_m": float,
     "h_m": float,
+    "board_rows": int,
+    "board_cols": int,
+    "board_gap_m": float,
 }
 _SINGLE_FIELDS = {"id": str, "marker": int, "marker_size_m": float}
 _CAMERA_FIELDS = {
@@ -214,6 +239,9 @@ _OPTIONAL = {
     "pitch_deg",
     "roll_deg",
     "dictionary",
+    "board_rows",
+    "board_cols",
+    "board_gap_m",
 }
 
 
@@ -373,12 +401,18 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
             r.problem(
                 "pair", i, "cone", f"{label}.cone", f"unknown cone '{e['cone']}' (cones: {known})"
             )
+        for key in ("board_rows", "board_cols"):
+            r.positive("pair", i, e, key, label)
+        if e.get("board_gap_m", 0.0) < 0:
+            r.problem("pair", i, "board_gap_m", f"{label}.board_gap_m", "must be 0 or more")
+        n_board = max(e.get("board_rows", 1), 1) * max(e.get("board_cols", 1), 1)
         for key in ("jacket_marker", "topside_marker"):
             if key in e:
-                claim_marker("pair", i, key, f"{label}.{key}", e[key])
+                for k in range(n_board):
+                    claim_marker("pair", i, key, f"{label}.{key}", e[key] + k)
         if "id" in e and any(p.id == e["id"] for p in pairs):
             r.problem("pair", i, "id", f"{label}.id", f"pair '{e['id']}' defined twice")
-        if all(k in e for k in _PAIR_FIELDS):
+        if all(k in e for k in _PAIR_FIELDS if k not in _OPTIONAL):
             pairs.append(Pair(**e))
     # Entries with problems of their own still count as known, so no error cascades from them.
     pair_ids = {
@@ -521,7 +555,11 @@ def site_to_toml(site: Site) -> str:
     for c in site.cones:
         w.table("[[cone]]", asdict(c))
     for p in site.pairs:
-        w.table("[[pair]]", asdict(p))
+        values = asdict(p)
+        if p.board_size == 1:
+            for key in ("board_rows", "board_cols", "board_gap_m"):
+                values.pop(key)
+        w.table("[[pair]]", values)
     for s in site.singles:
         w.table("[[single]]", asdict(s))
     for cam in site.cameras:

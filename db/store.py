@@ -92,6 +92,15 @@ def m001_site(db: sqlite_utils.Database) -> None:
     db["calibrations"].create_index(["camera", "stored_at"])
 
 
+@migrations()
+def m002_boards(db: sqlite_utils.Database) -> None:
+    """Targets may be boards of several markers (rows x cols, gap between them)."""
+    table = db["marker_pairs"]
+    table.add_column("board_rows", int, not_null_default=1)
+    table.add_column("board_cols", int, not_null_default=1)
+    table.add_column("board_gap_m", float, not_null_default=0.0)
+
+
 def db_path(explicit: str | os.PathLike | None = None) -> Path:
     """The store named by --db, else $TOPSIDE_DB, else ./topside.sqlite."""
     return Path(explicit or os.environ.get(DB_ENV) or DEFAULT_DB)

@@ -102,9 +102,9 @@ class CameraMeasurer:
         self.module_count = self.detector.getDictionary().markerSize + 2  # bits and border
         self.pairs = [site.pair(p) for p in camera.pairs]
         self.singles = [site.single(s) for s in camera.singles]
-        self.expected_ids = {m for p in self.pairs for m in (p.jacket_marker, p.topside_marker)}
+        self.expected_ids = {m for p in self.pairs for m in p.marker_ids}
         self.expected_ids |= {s.marker for s in self.singles}
-        self.site_ids = {m for p in site.pairs for m in (p.jacket_marker, p.topside_marker)}
+        self.site_ids = {m for p in site.pairs for m in p.marker_ids}
         self.site_ids |= {s.marker for s in site.singles}  # every id the site knows
         self.foreign_ids = self.site_ids - self.expected_ids  # other cameras' markers
         self._prior: dict[int, tuple[int, np.ndarray]] = {}  # id -> (frame, normal)
