@@ -14,6 +14,7 @@ from pathlib import Path
 
 import cv2
 
+from console.cones import FILTERS, FUSIONS
 from db.store import DB_ENV, DEFAULT_DB
 from worker import software_version
 from worker.calibration import CalibrationError
@@ -229,7 +230,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from console.replay import ReplayError, replay, singles_path
+    from console.replay import ReplayError, pairs_path, replay, singles_path
     from db.site import SiteError
 
     t0 = time.perf_counter()
@@ -242,12 +243,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 corners=args.corners,
                 cameras=args.camera,
                 progress=bar,
+                cones={"filter": args.filter, "fusion": args.fusion} if args.cones else None,
             )
     except (ReplayError, SiteError, KeyError) as exc:
         raise UserError(str(exc).strip("'\"")) from None
     dt = time.perf_counter() - t0
     singles = singles_path(Path(args.out))
-    text = f"{rows} pair measurements written to {args.out} in {dt:.1f} s"
+    what = "cone states" if args.cones else "pair measurements"
+    text = f"{rows} {what} written to {args.out} in {dt:.1f} s"
+    if args.cones:
+        text += f"; raw pair rows in {pairs_path(Path(args.out))}"
     if singles.exists():
         text += f"; single markers in {singles}"
     _emit(args, {"rows": rows, "out": args.out, "seconds": dt}, text)
@@ -255,13 +260,25 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from console.evaluate import EvalError, evaluate, format_table
+    from console.evaluate import (
+        EvalError,
+        evaluate,
+        evaluate_cones,
+        format_cones_table,
+        format_table,
+        is_cones_file,
+    )
 
+    offsets, truth = Path(args.offsets), Path(args.truth)
     try:
-        ev = evaluate(Path(args.offsets), Path(args.truth))
+        if is_cones_file(offsets):
+            ev = evaluate_cones(offsets, truth, truth.with_name("visibility.csv"))
+            _emit(args, ev.to_json(), format_cones_table(ev))
+        else:
+            ev = evaluate(offsets, truth)
+            _emit(args, ev.to_json(), format_table(ev))
     except EvalError as exc:
         raise UserError(str(exc)) from None
-    _emit(args, ev.to_json(), format_table(ev))
     return 0
 
 
@@ -432,6 +449,26 @@ def build_parser() -> argparse.ArgumentParser:
         default="edges",
         help="edges: corners from the four fitted marker edges (default); subpix: ArUco's own",
     )
+    rep.add_argument(
+        "--cones",
+        action="store_true",
+        help="write the tracked cones (fused, filtered, heading, derived cones, clearance) to "
+        "OUT and the raw pair rows to OUT-pairs.csv",
+    )
+    rep.add_argument(
+        "--filter",
+        choices=FILTERS,
+        default="kalman",
+        help="with --cones: kalman: constant-velocity Kalman filter (default); average: the "
+        "thesis's 10-sample running average; none",
+    )
+    rep.add_argument(
+        "--fusion",
+        choices=FUSIONS,
+        default="information",
+        help="with --cones: information: each axis by its inverse variance, disagreeing cameras "
+        "rejected (default); axes: the thesis's, in-plane axes and z alike, depth ignored",
+    )
 
     ev = add(
         "eval",
@@ -440,7 +477,9 @@ def build_parser() -> argparse.ArgumentParser:
         "Per cone and axis: e_MAE, |e|_MAX, sigma_e (N-1), mu_e (thesis eqs 5.3-5.6), p95 |e|, "
         "availability and lag in frames; per camera in its own pair frame, per cone fused.",
     )
-    ev.add_argument("offsets", type=Path, help="offsets CSV from `topside replay`")
+    ev.add_argument(
+        "offsets", type=Path, help="offsets CSV from `topside replay` (with or without --cones)"
+    )
     ev.add_argument("truth", type=Path, help="truth.csv of the bundle")
 
     demo = add(

@@ -262,3 +262,207 @@ def format_table(ev: Evaluation) -> str:
         f"avail={ev.overall_avail_pct:.1f}%"
     )
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- tracked cones
+
+
+CONE_REQUIRED = ("t_s", "frame", "cone", "dx_m", "dy_m", "dz_m", "heading_deg", "quality")
+
+
+@dataclass
+class ConeEvaluation:
+    """Scores of `replay --cones` output: per cone and axis, measured and derived apart."""
+
+    per_cone: list[AxisStats]
+    derived: list[AxisStats]
+    heading: AxisStats | None
+    visible: list[dict]  # per camera: availability over the frames its pair was in view
+    qualities: dict[str, dict[str, int]]  # cone -> quality -> rows
+    overall_mae_m: float
+    overall_max_m: float
+    overall_avail_pct: float
+
+    def to_json(self) -> dict:
+        return _no_nan(
+            {
+                "per_cone": [asdict(s) for s in self.per_cone],
+                "derived": [asdict(s) for s in self.derived],
+                "heading": asdict(self.heading) if self.heading else None,
+                "visible": self.visible,
+                "qualities": self.qualities,
+                "overall": {
+                    "mae_m": self.overall_mae_m,
+                    "max_m": self.overall_max_m,
+                    "avail_pct": self.overall_avail_pct,
+                },
+            }
+        )
+
+
+def is_cones_file(path: Path) -> bool:
+    try:
+        with Path(path).open(newline="") as fh:
+            header = next(csv.reader(fh), [])
+    except OSError as exc:
+        raise EvalError(f"{path}: cannot read: {exc.strerror}") from None
+    return "quality" in header and "camera" not in header
+
+
+def _read_truth(truth_path: Path):
+    rows = _read_csv(truth_path, TRUTH_COLUMNS, "truth")
+    truth: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
+    heading: dict[int, float] = {}
+    monitored: set[str] = set()
+    for i, r in enumerate(rows, start=2):
+        f = int(_float(r, "frame", truth_path, i))
+        truth[r["cone"]][f] = np.array(
+            [_float(r, k, truth_path, i) for k in ("dx_m", "dy_m", "dz_m")]
+        )
+        if r.get("heading_deg") not in (None, ""):
+            heading[f] = _float(r, "heading_deg", truth_path, i)
+        if r.get("monitored", "1") != "0":
+            monitored.add(r["cone"])
+    if not truth:
+        raise EvalError(f"{truth_path}: no truth rows")
+    return truth, heading, monitored
+
+
+def evaluate_cones(
+    cones_path: Path, truth_path: Path, visibility_path: Path | None = None
+) -> ConeEvaluation:
+    cones_path, truth_path = Path(cones_path), Path(truth_path)
+    truth, heading_truth, monitored = _read_truth(truth_path)
+    rows = _read_csv(cones_path, CONE_REQUIRED, "cones")
+    measured: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
+    derived: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
+    heading: dict[int, float] = {}
+    qualities: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+    for i, r in enumerate(rows, start=2):
+        f = int(_float(r, "frame", cones_path, i))
+        x = np.array([_float(r, k, cones_path, i) for k in ("dx_m", "dy_m", "dz_m")])
+        (derived if r["quality"] == "derived" else measured)[r["cone"]][f] = x
+        qualities[r["cone"]][r["quality"]] += 1
+        if r["heading_deg"] != "":
+            heading[f] = _float(r, "heading_deg", cones_path, i)
+    for cone in [c for c in derived if c not in truth]:
+        del derived[cone]  # an older bundle has truth for the monitored cones only
+    for cone in measured:
+        if cone not in truth:
+            raise EvalError(f"{cones_path}: cone {cone} has no truth in {truth_path}")
+
+    def stats(group: str, values: dict[int, np.ndarray], cone: str) -> list[AxisStats]:
+        return [
+            axis_stats(
+                group,
+                axis,
+                {f: v[k] for f, v in values.items()},
+                {f: v[k] for f, v in truth[cone].items()},
+            )
+            for k, axis in enumerate("xyz")
+        ]
+
+    per_cone: list[AxisStats] = []
+    all_abs: list[float] = []
+    avail = []
+    for cone in sorted(monitored):
+        values = measured.get(cone, {})
+        per_cone += stats(f"cone {cone}", values, cone)
+        all_abs += [
+            float(a)
+            for f, v in values.items()
+            if f in truth[cone]
+            for a in np.abs(v - truth[cone][f])
+        ]
+        avail.append(100.0 * sum(1 for f in values if f in truth[cone]) / len(truth[cone]))
+    derived_stats: list[AxisStats] = []
+    for cone in sorted(derived):
+        derived_stats += stats(f"cone {cone} derived", derived[cone], cone)
+    heading_stats = None
+    if heading_truth and heading:
+        heading_stats = axis_stats("heading (deg)", "yaw", heading, heading_truth)
+    visible = (
+        visible_availability(_pairs_beside(cones_path), visibility_path)
+        if visibility_path is not None and visibility_path.is_file()
+        else []
+    )
+    return ConeEvaluation(
+        per_cone=per_cone,
+        derived=derived_stats,
+        heading=heading_stats,
+        visible=visible,
+        qualities={c: dict(q) for c, q in sorted(qualities.items())},
+        overall_mae_m=float(np.mean(all_abs)) if all_abs else math.nan,
+        overall_max_m=float(np.max(all_abs)) if all_abs else math.nan,
+        overall_avail_pct=float(np.mean(avail)) if avail else 0.0,
+    )
+
+
+def _pairs_beside(cones_path: Path) -> Path:
+    return cones_path.with_name(f"{cones_path.stem}-pairs{cones_path.suffix or '.csv'}")
+
+
+VISIBILITY_COLUMNS = ("frame", "camera", "pair", "in_view")
+
+
+def visible_availability(pairs_path: Path, visibility_path: Path) -> list[dict]:
+    """Per camera: of the frames in which both its pair's targets were wholly in view (and wide
+    enough, visibility.csv of the bundle), the share it measured."""
+    vis = _read_csv(visibility_path, VISIBILITY_COLUMNS, "visibility")
+    if not pairs_path.is_file():
+        raise EvalError(f"{pairs_path}: the pair measurements beside the cones file are missing")
+    seen = {
+        (r["camera"], int(_float(r, "frame", pairs_path, i)))
+        for i, r in enumerate(_read_csv(pairs_path, OFFSET_COLUMNS[:5], "offsets"), start=2)
+    }
+    counts: dict[str, list[int]] = defaultdict(lambda: [0, 0])
+    for i, r in enumerate(vis, start=2):
+        if r["in_view"] == "1":
+            c = counts[r["camera"]]
+            c[0] += 1
+            c[1] += (r["camera"], int(_float(r, "frame", visibility_path, i))) in seen
+    return [
+        {
+            "camera": cam,
+            "in_view_frames": n,
+            "measured_frames": k,
+            "avail_pct": 100.0 * k / n if n else math.nan,
+        }
+        for cam, (n, k) in sorted(counts.items())
+    ]
+
+
+def format_cones_table(ev: ConeEvaluation) -> str:
+    head = f"{'group':<20}{'axis':<6}{'n':>6}{'MAE':>7}{'MAX':>7}{'sigma':>7}{'mu':>7}"
+    head += f"{'p95':>7}{'avail%':>7}{'lag':>4}"
+    lines = [
+        "errors in metres, vessel axes (x port, y astern, z up); cones fused and filtered",
+        head,
+    ]
+
+    def line(s: AxisStats) -> str:
+        return (
+            f"{s.group:<20}{s.axis:<6}{s.n:>6}{s.mae_m:>7.3f}{s.max_m:>7.3f}{s.sigma_m:>7.3f}"
+            f"{s.mu_m:>7.3f}{s.p95_m:>7.3f}{s.avail_pct:>7.1f}{s.lag_frames:>4}"
+        )
+
+    lines.append("-- monitored cones")
+    lines += [line(s) for s in ev.per_cone]
+    if ev.derived:
+        lines.append("-- derived cones (rigid topside, from the monitored ones)")
+        lines += [line(s) for s in ev.derived]
+    if ev.heading:
+        lines.append("-- heading, degrees")
+        lines.append(line(ev.heading))
+    for cone, q in ev.qualities.items():
+        lines.append(f"cone {cone}: " + ", ".join(f"{k} {v}" for k, v in sorted(q.items())))
+    for v in ev.visible:
+        lines.append(
+            f"{v['camera']}: measured {v['measured_frames']} of {v['in_view_frames']} frames"
+            f" with its pair in view ({v['avail_pct']:.1f}%)"
+        )
+    lines.append(
+        f"overall MAE={ev.overall_mae_m:.3f} m MAX={ev.overall_max_m:.3f} m "
+        f"avail={ev.overall_avail_pct:.1f}%"
+    )
+    return "\n".join(lines)

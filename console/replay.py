@@ -7,6 +7,7 @@ from collections.abc import Callable
 from contextlib import ExitStack
 from pathlib import Path
 
+from console.cones import CONE_COLUMNS, ConeTracker
 from console.evaluate import OFFSET_COLUMNS
 from db.site import Site, parse_site
 from worker.calibration import Calibration, CalibrationError
@@ -80,6 +81,11 @@ def load_bundle_site(bundle: Path) -> Site:
     return parse_site(path)
 
 
+def pairs_path(out: Path) -> Path:
+    """Where `replay --cones` keeps the raw pair measurements: beside the cones, '-pairs'."""
+    return out.with_name(f"{out.stem}-pairs{out.suffix or '.csv'}")
+
+
 def replay(
     bundle: Path,
     out: Path,
@@ -88,11 +94,38 @@ def replay(
     corners: str = "edges",
     cameras: list[str] | None = None,
     progress: Callable[[str, int, int], None] | None = None,
+    cones: dict | None = None,
 ) -> int:
     """Writes one row per frame and pair seen; returns the number of rows.
 
-    Single markers (thesis F.2), when the site has any, go to singles_path(out).
+    Single markers (thesis F.2), when the site has any, go to singles_path(out). With `cones`
+    (ConeTracker options, {} for the defaults) `out` gets the tracked cones, one row per epoch
+    and cone, and the raw pair rows go to pairs_path(out): raw data apart from derived.
     """
+    if cones is None:
+        return _replay_pairs(bundle, out, method, corners, cameras, progress, None)
+    site = load_bundle_site(Path(bundle))
+    tracker = ConeTracker(site, **cones)
+    measurements: list[PairMeasurement] = []
+    _replay_pairs(bundle, pairs_path(out), method, corners, cameras, progress, measurements)
+    states = tracker.run(measurements)
+    with out.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, CONE_COLUMNS)
+        writer.writeheader()
+        for state in states:
+            writer.writerow(state.row())
+    return len(states)
+
+
+def _replay_pairs(
+    bundle: Path,
+    out: Path,
+    method: str,
+    corners: str,
+    cameras: list[str] | None,
+    progress: Callable[[str, int, int], None] | None,
+    keep: list[PairMeasurement] | None,
+) -> int:
     site = load_bundle_site(Path(bundle))
     chosen = [site.camera(c) for c in cameras] if cameras else list(site.cameras)
     plan = []
@@ -129,6 +162,8 @@ def replay(
                     for m in result.pairs:
                         writer.writerow(measurement_row(m, cam.yaw_deg))
                         rows += 1
+                    if keep is not None:
+                        keep.extend(result.pairs)
                     for m in result.singles:
                         singles.writerow(single_row(m))
                     if progress:

@@ -53,6 +53,42 @@ def test_both_methods_run_and_the_marker_method_is_labelled(bundle, tmp_path):
     assert {row["camera"] for row in rows} == {"drone-a"}
 
 
+def test_replay_cones_tracks_every_cone_and_eval_scores_it(bundle, tmp_path):
+    out = tmp_path / "cones.csv"
+    r = topside("replay", bundle, "--cones", "--out", out)
+    assert r.returncode == 0, r.stderr
+    rows = read_rows(out)
+    assert list(rows[0])[:12] == [
+        "t_s", "frame", "cone", "dx_m", "dy_m", "dz_m", "sx_m", "sy_m", "sz_m",
+        "heading_deg", "clearance_m", "quality",
+    ]  # fmt: skip
+    frames = json.loads((bundle / "bundle.json").read_text())["frame_count"]
+    assert len(rows) == 4 * frames  # A and D measured, B and C derived from them
+    quality = {(row["cone"], row["quality"]) for row in rows}
+    assert quality == {("A", "fused"), ("D", "fused"), ("B", "derived"), ("C", "derived")}
+    assert all(abs(float(row["heading_deg"])) < 0.2 for row in rows)  # the topside does not yaw
+    for row in rows:
+        assert float(row["clearance_m"]) == pytest.approx(float(row["dz_m"]) - 1.0, abs=1e-5)
+    assert (tmp_path / "cones-pairs.csv").is_file()  # the raw pair rows, kept apart
+    r = topside("eval", out, bundle / "truth.csv", "--json")
+    assert r.returncode == 0, r.stderr
+    ev = json.loads(r.stdout)
+    assert ev["overall"]["avail_pct"] == 100.0
+    assert ev["overall"]["mae_m"] < 0.01
+    assert {s["group"] for s in ev["per_cone"]} == {"cone A", "cone D"}
+    text = topside("eval", out, bundle / "truth.csv").stdout
+    assert "cone A: fused" in text and max(len(line) for line in text.splitlines()) <= 80
+
+
+def test_replay_cones_with_the_thesis_chain(bundle, tmp_path):
+    out = tmp_path / "thesis.csv"
+    args = ("--method", "marker", "--corners", "subpix", "--filter", "average", "--fusion", "axes")
+    r = topside("replay", bundle, "--cones", "--out", out, *args)
+    assert r.returncode == 0, r.stderr
+    rows = read_rows(out)
+    assert {row["quality"] for row in rows} == {"fused", "derived"}
+
+
 def test_unreadable_video_is_a_one_line_error(bundle, tmp_path):
     broken = tmp_path / "broken"
     subprocess.run(["cp", "-r", str(bundle), str(broken)], check=True)

@@ -1,0 +1,429 @@
+"""From pair measurements to the state of every cone: fused, filtered, with heading, the derived
+offsets of the cones nobody watches, and the vertical. Pure numpy, no I/O: `topside replay
+--cones` and the live hub run the same `ConeTracker`.
+
+One step of the tracker takes one epoch: the measurements of all cameras captured within a
+short window (by capture timestamp, never by arrival). For each cone:
+1. each measurement is moved to the epoch's time with the cone's filtered velocity;
+2. the measurements are combined by their information (inverse covariance), so each camera's
+   poor depth axis counts for little; a camera that disagrees with the others beyond its
+   uncertainty (Mahalanobis distance over a chi-square gate) is rejected and named, not averaged;
+3. the motion filter (constant-velocity Kalman, or the thesis's running average) takes the
+   combined value.
+Then, from two or more cones with a value: the heading of the topside (2-D rigid fit to the
+nominal cone positions), tilt from three or more, and the predicted offsets of the others,
+marked derived, with their propagated uncertainty.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from console.filters import ConstantVelocity, RunningAverage
+from console.fusion import fuse
+from console.rigid import derived_offsets, derived_sigma_m, planar_motion, tilt_deg
+from db.site import Cone, Site
+from worker.geometry import yaw_matrix
+
+FILTERS = ("kalman", "average", "none")
+FUSIONS = ("information", "axes")
+# Chi-square, 3 degrees of freedom, 99.9 %: beyond it two cameras do not see the same cone.
+GATE_CHI2 = 16.27
+# ... and not for differences a tape measure would shrug at: the gate needs both.
+GATE_MIN_M = 0.030
+DEFAULT_WINDOW_S = 1.0 / 60.0  # half a frame at 30 fps: frames captured together
+STALE_S = 0.5  # a cone's own value older than this no longer feeds heading or derived cones
+JUMP_STRIKES = 3  # consecutive rejected epochs after which the filter believes the cameras
+# Thesis fusion (eq. 5.8): each camera's in-plane axis and z count alike, its depth not at all.
+AXES_SIGMA_M = 0.01
+AXES_DEPTH_SIGMA_M = 10.0
+
+QUALITIES = ("fused", "single", "disputed", "derived")
+CONE_COLUMNS = (
+    "t_s",
+    "frame",
+    "cone",
+    "dx_m",
+    "dy_m",
+    "dz_m",
+    "sx_m",
+    "sy_m",
+    "sz_m",
+    "heading_deg",
+    "clearance_m",
+    "quality",
+    "travel_m",
+    "entered",
+    "roll_deg",
+    "pitch_deg",
+    "cameras",
+    "rejected",
+)
+
+
+class Measurement(Protocol):
+    """What the tracker needs of a pair measurement (worker.measure.PairMeasurement has it)."""
+
+    t_s: float
+    frame: int
+    camera: str
+    cone: str
+    offset_m: np.ndarray
+    cov_m2: np.ndarray
+
+
+@dataclass(frozen=True)
+class ConeState:
+    t_s: float
+    frame: int
+    cone: str
+    offset_m: np.ndarray  # (3,) dx, dy, dz from set-down, vessel axes
+    cov_m2: np.ndarray  # 3x3
+    quality: str  # fused (two cameras or more agree), single (degraded), disputed, derived
+    s_m: float  # length of the cone's conical part
+    heading_deg: float = math.nan  # topside yaw from its set-down heading; nan with < 2 cones
+    tilt_deg: tuple[float, float] | None = None  # (roll, pitch) with three cones or more
+    cameras: tuple[str, ...] = ()  # whose measurements were used
+    rejected: tuple[str, ...] = ()  # cameras that disagreed and were left out
+
+    @property
+    def sigma_m(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.cov_m2))
+
+    @property
+    def travel_m(self) -> float:
+        """Remaining vertical travel to set-down, H - h."""
+        return float(self.offset_m[2])
+
+    @property
+    def clearance_m(self) -> float:
+        """Height of the cone tip above the bucket, H - h - s; entry at 0."""
+        return float(self.offset_m[2]) - self.s_m
+
+    @property
+    def entered(self) -> bool:
+        return self.clearance_m <= 0.0
+
+    def row(self) -> dict:
+        """One row of CONE_COLUMNS, formatted."""
+        d, s = self.offset_m, self.sigma_m
+        roll, pitch = self.tilt_deg if self.tilt_deg is not None else (math.nan, math.nan)
+        return {
+            "t_s": f"{self.t_s:.6f}",
+            "frame": self.frame,
+            "cone": self.cone,
+            "dx_m": f"{d[0]:.6f}",
+            "dy_m": f"{d[1]:.6f}",
+            "dz_m": f"{d[2]:.6f}",
+            "sx_m": f"{s[0]:.6f}",
+            "sy_m": f"{s[1]:.6f}",
+            "sz_m": f"{s[2]:.6f}",
+            "heading_deg": _fmt(self.heading_deg, 4),
+            "clearance_m": f"{self.clearance_m:.6f}",
+            "quality": self.quality,
+            "travel_m": f"{self.travel_m:.6f}",
+            "entered": int(self.entered),
+            "roll_deg": _fmt(roll, 4),
+            "pitch_deg": _fmt(pitch, 4),
+            "cameras": " ".join(self.cameras),
+            "rejected": " ".join(self.rejected),
+        }
+
+
+def _fmt(v: float, digits: int) -> str:
+    return "" if not math.isfinite(v) else f"{v:.{digits}f}"
+
+
+# ---------------------------------------------------------------- epochs
+
+
+def epochs(measurements: Iterable[Measurement], window_s: float) -> Iterator[list[Measurement]]:
+    """Groups measurements by capture time: an epoch holds every measurement captured within
+    window_s of its first one. Input in any order; epochs come out in time order."""
+    pending = sorted(measurements, key=lambda m: (m.t_s, m.camera))
+    group: list[Measurement] = []
+    for m in pending:
+        if group and m.t_s - group[0].t_s > window_s:
+            yield group
+            group = []
+        group.append(m)
+    if group:
+        yield group
+
+
+# ---------------------------------------------------------------- combining one cone
+
+
+@dataclass(frozen=True)
+class Combined:
+    offset_m: np.ndarray
+    cov_m2: np.ndarray
+    used: tuple[int, ...]  # indices into the measurements given
+    rejected: tuple[int, ...]
+    quality: str
+
+
+def mahalanobis2(d: np.ndarray, S: np.ndarray) -> float:
+    return float(d @ np.linalg.solve(S, d))
+
+
+def disagrees(d: np.ndarray, S: np.ndarray, gate_chi2: float = GATE_CHI2) -> bool:
+    return mahalanobis2(d, S) > gate_chi2 and float(np.linalg.norm(d)) > GATE_MIN_M
+
+
+def combine(
+    offsets_m: Sequence[np.ndarray],
+    covs_m2: Sequence[np.ndarray],
+    predicted: tuple[np.ndarray, np.ndarray] | None = None,
+    gate_chi2: float = GATE_CHI2,
+) -> Combined:
+    """Information-weighted mean with rejection of the camera that disagrees.
+
+    With three or more, the measurement farthest from the mean of the others (in its own and
+    their uncertainty) is dropped while it lies beyond the gate. With two that disagree, the
+    filter's prediction (offset, covariance) is the referee; without one, both are kept and the
+    result is marked disputed: the tracker cannot tell which camera is wrong, and says so.
+    """
+    xs = [np.asarray(x, dtype=np.float64) for x in offsets_m]
+    Cs = [np.asarray(C, dtype=np.float64) for C in covs_m2]
+    keep = list(range(len(xs)))
+    rejected: list[int] = []
+    while len(keep) >= 3:
+        worst, worst_d2 = -1, 0.0
+        for i in keep:
+            others = [j for j in keep if j != i]
+            xo, Co = fuse([xs[j] for j in others], [Cs[j] for j in others])
+            d = xs[i] - xo
+            if disagrees(d, Cs[i] + Co, gate_chi2):
+                d2 = mahalanobis2(d, Cs[i] + Co)
+                if d2 > worst_d2:
+                    worst, worst_d2 = i, d2
+        if worst < 0:
+            break
+        keep.remove(worst)
+        rejected.append(worst)
+    quality = "fused" if len(keep) >= 2 else "single"
+    if len(keep) == 2:
+        a, b = keep
+        if disagrees(xs[a] - xs[b], Cs[a] + Cs[b], gate_chi2):
+            if predicted is None:
+                quality = "disputed"
+            else:
+                xp, Cp = predicted
+                da = mahalanobis2(xs[a] - xp, Cs[a] + Cp)
+                db = mahalanobis2(xs[b] - xp, Cs[b] + Cp)
+                bad = a if da > db else b
+                keep.remove(bad)
+                rejected.append(bad)
+                quality = "single"
+    x, C = fuse([xs[i] for i in keep], [Cs[i] for i in keep])
+    return Combined(x, C, tuple(keep), tuple(sorted(rejected)), quality)
+
+
+def axes_covariance(yaw_deg: float) -> np.ndarray:
+    """The thesis's combination as a covariance: a camera's in-plane axis and z weigh alike,
+    its depth nothing (thesis eq. 5.8 for cameras at 45 degrees)."""
+    R = yaw_matrix(yaw_deg)
+    return R @ np.diag([AXES_SIGMA_M**2, AXES_DEPTH_SIGMA_M**2, AXES_SIGMA_M**2]) @ R.T
+
+
+# ---------------------------------------------------------------- the tracker
+
+
+@dataclass
+class _ConeTrack:
+    cone: Cone
+    filter: ConstantVelocity | RunningAverage | None
+    last_t_s: float | None = None
+    last_offset_m: np.ndarray | None = None
+    last_cov_m2: np.ndarray | None = None
+    strikes: int = 0
+    velocity_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+class ConeTracker:
+    """The cone states of one site, epoch by epoch; see the module docstring."""
+
+    def __init__(
+        self,
+        site: Site,
+        *,
+        filter: str = "kalman",
+        fusion: str = "information",
+        accel_psd: float = 0.1,
+        average_n: int = 10,
+        gate_chi2: float = GATE_CHI2,
+        stale_s: float = STALE_S,
+    ):
+        if filter not in FILTERS:
+            raise ValueError(f"unknown filter '{filter}' (filters: {', '.join(FILTERS)})")
+        if fusion not in FUSIONS:
+            raise ValueError(f"unknown fusion '{fusion}' (known: {', '.join(FUSIONS)})")
+        self.site = site
+        self.fusion = fusion
+        self.gate_chi2 = gate_chi2
+        self.stale_s = stale_s
+        self.yaw_deg = {c.id: c.yaw_deg for c in site.cameras}
+
+        def make_filter():
+            if filter == "kalman":
+                return ConstantVelocity(accel_psd)
+            if filter == "average":
+                return RunningAverage(average_n)
+            return None
+
+        self.tracks = {c.name: _ConeTrack(c, make_filter()) for c in site.cones}
+
+    def run(self, measurements: Iterable[Measurement], window_s: float = DEFAULT_WINDOW_S):
+        """Every epoch of a batch (a replay): the cone states in time order."""
+        out: list[ConeState] = []
+        for group in epochs(measurements, window_s):
+            out.extend(self.step(group))
+        return out
+
+    def step(self, group: Sequence[Measurement]) -> list[ConeState]:
+        """One epoch: the measured cones' states, then the derived ones."""
+        t_epoch = max(m.t_s for m in group)
+        frame = max(m.frame for m in group)
+        by_cone: dict[str, list[Measurement]] = {}
+        for m in group:
+            if m.cone in self.tracks:
+                by_cone.setdefault(m.cone, []).append(m)
+        measured = [self._update(self.tracks[c], ms, t_epoch, frame) for c, ms in by_cone.items()]
+        measured = [s for s in measured if s is not None]
+        return self._rigid(measured, t_epoch, frame)
+
+    def _update(self, track: _ConeTrack, ms: list[Measurement], t_s: float, frame: int):
+        xs, Cs = [], []
+        for m in ms:
+            x = np.asarray(m.offset_m, dtype=np.float64)
+            xs.append(x + track.velocity_m_s * (t_s - m.t_s))  # to the epoch's capture time
+            if self.fusion == "axes":
+                Cs.append(axes_covariance(self.yaw_deg.get(m.camera, 0.0)))
+            else:
+                Cs.append(np.asarray(m.cov_m2, dtype=np.float64))
+        predicted = self._predicted(track, t_s)
+        if self.fusion == "axes":
+            x, C = fuse(xs, Cs)
+            c = Combined(x, C, tuple(range(len(xs))), (), "fused" if len(xs) > 1 else "single")
+        else:
+            c = combine(xs, Cs, predicted, self.gate_chi2)
+        value, cov = self._filter(track, t_s, c.offset_m, c.cov_m2, predicted)
+        return ConeState(
+            t_s=t_s,
+            frame=frame,
+            cone=track.cone.name,
+            offset_m=value,
+            cov_m2=cov,
+            quality=c.quality,
+            s_m=track.cone.s_m,
+            cameras=tuple(sorted(ms[i].camera for i in c.used)),
+            rejected=tuple(sorted(ms[i].camera for i in c.rejected)),
+        )
+
+    def _predicted(self, track: _ConeTrack, t_s: float):
+        if track.last_t_s is None or t_s - track.last_t_s > self.stale_s:
+            return None
+        if isinstance(track.filter, ConstantVelocity) and track.filter.t_s is not None:
+            dt = t_s - track.filter.t_s
+            x = track.filter.x[:3] + dt * track.filter.x[3:]
+            P = track.filter.P
+            C = P[:3, :3] + dt * (P[:3, 3:] + P[3:, :3]) + dt * dt * P[3:, 3:]
+            return x, C + track.filter.q * dt**3 / 3 * np.eye(3)
+        return track.last_offset_m, track.last_cov_m2
+
+    def _filter(self, track: _ConeTrack, t_s, x, C, predicted):
+        f = track.filter
+        if isinstance(f, ConstantVelocity) and predicted is not None:
+            # A jump no motion explains (both cameras on a wrong pose, a bad frame) is held
+            # off for a few epochs; if it persists, the cameras are right and the filter resets.
+            xp, Cp = predicted
+            if disagrees(x - xp, C + Cp, self.gate_chi2 * 4):
+                track.strikes += 1
+                if track.strikes < JUMP_STRIKES:
+                    return xp, Cp
+                f.t_s = None
+            track.strikes = 0
+        if isinstance(f, ConstantVelocity):
+            value = f.update(t_s, x, C)
+            cov = f.cov_m2
+            track.velocity_m_s = f.x[3:].copy()
+        elif isinstance(f, RunningAverage):
+            value = f.update(t_s, x)
+            cov = C
+        else:
+            value, cov = x, C
+        track.last_t_s, track.last_offset_m, track.last_cov_m2 = t_s, value, cov
+        return value, cov
+
+    def _rigid(self, measured: list[ConeState], t_s: float, frame: int) -> list[ConeState]:
+        """Heading and tilt from the cones with a value now, and the derived cones."""
+        known = {s.cone: (s.offset_m, s.cov_m2) for s in measured}
+        for name, tr in self.tracks.items():  # cones measured recently, moved to now
+            if name not in known and tr.last_t_s is not None and t_s - tr.last_t_s <= self.stale_s:
+                known[name] = (
+                    tr.last_offset_m + tr.velocity_m_s * (t_s - tr.last_t_s),
+                    tr.last_cov_m2,
+                )
+        if len(known) < 2:
+            return measured
+        names = sorted(known)
+        nominal = np.array([[self.tracks[n].cone.x_m, self.tracks[n].cone.y_m] for n in names])
+        offsets = np.array([known[n][0] for n in names])
+        sig = np.array([np.sqrt(np.diag(known[n][1])) for n in names])
+        motion = planar_motion(nominal, offsets[:, :2])
+        tilt = tilt_deg(nominal, offsets[:, 2]) if len(names) >= 3 else None
+        out = [_with(s, motion.yaw_deg, tilt) for s in measured]
+        targets = [n for n in self.tracks if n not in known]
+        if not targets:
+            return out
+        target_xy = np.array([[self.tracks[n].cone.x_m, self.tracks[n].cone.y_m] for n in targets])
+        dxy = derived_offsets(target_xy, motion)
+        sxy = derived_sigma_m(nominal, offsets[:, :2], sig[:, :2], target_xy)
+        dz, sz = _derived_heights(nominal, offsets[:, 2], sig[:, 2], target_xy)
+        for k, name in enumerate(targets):
+            cov = np.diag([sxy[k, 0] ** 2, sxy[k, 1] ** 2, sz[k] ** 2])
+            out.append(
+                ConeState(
+                    t_s=t_s,
+                    frame=frame,
+                    cone=name,
+                    offset_m=np.array([dxy[k, 0], dxy[k, 1], dz[k]]),
+                    cov_m2=cov,
+                    quality="derived",
+                    s_m=self.tracks[name].cone.s_m,
+                    heading_deg=motion.yaw_deg,
+                    tilt_deg=tilt,
+                    cameras=tuple(names),
+                )
+            )
+        return out
+
+
+def _with(s: ConeState, heading_deg: float, tilt) -> ConeState:
+    from dataclasses import replace
+
+    return replace(s, heading_deg=heading_deg, tilt_deg=tilt)
+
+
+def _derived_heights(
+    nominal_xy_m: np.ndarray, dz_m: np.ndarray, sz_m: np.ndarray, target_xy_m: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Heights of unwatched cones: the plane through three cones or more; with two, their mean
+    (no tilt is known), its sigma widened by half their difference."""
+    if len(dz_m) >= 3:
+        A = np.column_stack([np.ones(len(dz_m)), nominal_xy_m])
+        W = np.diag(1.0 / np.maximum(sz_m, 1e-6) ** 2)
+        N = np.linalg.inv(A.T @ W @ A)
+        coef = N @ A.T @ W @ dz_m
+        B = np.column_stack([np.ones(len(target_xy_m)), target_xy_m])
+        return B @ coef, np.sqrt(np.einsum("ij,jk,ik->i", B, N, B))
+    mean = float(np.mean(dz_m))
+    sigma = math.hypot(float(np.sqrt(np.mean(sz_m**2))), 0.5 * float(np.ptp(dz_m)))
+    n = len(target_xy_m)
+    return np.full(n, mean), np.full(n, sigma)
