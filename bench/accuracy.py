@@ -12,6 +12,8 @@ Sections:
             console.evaluate; then a summary with the in-plane errors pooled over the cameras
   timing    ms per frame of detection, edge corners, pose + pair, and the whole
             CameraMeasurer.measure, one OpenCV thread, at 1920x1080 and 936x594
+  experiments  the thesis experiments as tracked cones, ours beside the thesis method and the
+            thesis's published figures, checked against the targets (bench/experiments.py)
 
 The corner method (CameraMeasurer corners=, default edges) is a further axis: `--corners
 edges,subpix` replays every bundle with both.
@@ -56,8 +58,9 @@ from worker.sources import FileSource
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_REAL = ROOT.parent / "shared" / "data" / "real"
-SECTIONS = ("calib", "accuracy", "timing")
+SECTIONS = ("calib", "accuracy", "timing", "experiments")
 TIMING_SCENARIO = "c1-p5"
+ACCURACY_SCENARIOS = tuple(f"c{c}-p{p}" for c in (1, 2) for p in (5, 6, 7))
 CAMERA_LABEL = {"hd": "hd 1920x1080", "thesis": "thesis 936x594"}
 CORNER_TEXT = {
     "edges": "corners from the four fitted marker edges, worker.edges",
@@ -861,8 +864,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--scenarios",
         type=comma_list(tuple(SCENARIOS), "scenario"),
-        default=",".join(SCENARIOS),
-        help="comma list of scenarios (accuracy section)",
+        default=",".join(ACCURACY_SCENARIOS),
+        help="comma list of scenarios (accuracy section; default the procedures 5-7)",
+    )
+    p.add_argument(
+        "--experiments",
+        type=comma_list(tuple(SCENARIOS), "scenario"),
+        default=None,
+        help="comma list of scenarios of the experiments section (default: all)",
+    )
+    p.add_argument(
+        "--work",
+        type=Path,
+        default=ROOT / "out" / "bench-bundles",
+        help="where the experiments section renders its bundles and keeps them for reuse",
     )
     p.add_argument(
         "--cameras",
@@ -959,6 +974,13 @@ def main(argv: list[str] | None = None) -> int:
     if "timing" in args.sections:
         result["timing"] = run_timing(args)
         emit(format_timing(result["timing"]))
+    if "experiments" in args.sections:
+        import experiments
+
+        names = args.experiments or list(SCENARIOS)
+        result["experiments"] = experiments.run(
+            names, "thesis", 30.0, args.seed, args.work, os.cpu_count() or 1, emit
+        )
     result["total_seconds"] = time.perf_counter() - started
     emit(f"\ntotal run time {result['total_seconds'] / 60:.1f} min")
     text = json.dumps(clean(result), indent=1)
