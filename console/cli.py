@@ -284,7 +284,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Render a short scene, replay it, print its accuracy table."""
-    from console.evaluate import evaluate, format_table
+    from console.evaluate import evaluate_cones, format_cones_table
     from console.replay import replay
     from worker.sim.bundle import render_bundle
 
@@ -304,15 +304,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
             )
             if not quiet:
                 print("demo: replaying every camera's video through the measurement path")
-            offsets = work / "offsets.csv"
-            replay(bundle, offsets, progress=bar)
-        ev = evaluate(offsets, bundle / "truth.csv")
+                print("demo: then fusing, filtering and tracking the cones")
+            cones = work / "cones.csv"
+            replay(bundle, cones, progress=bar, cones={})
+        ev = evaluate_cones(cones, bundle / "truth.csv", bundle / "visibility.csv")
         if not quiet:
             print("demo: required: errors below 0.150 m (thesis Table 2.1)")
             print("demo: the thesis measured MAE 0.034 m (configuration 2), 0.048 m (config. 1)")
             if not args.out:
                 print("demo: the bundle is deleted afterwards; keep it with --out DIR")
-        _emit(args, ev.to_json(), format_table(ev))
+        _emit(args, ev.to_json(), format_cones_table(ev))
     return 0
 
 

@@ -95,6 +95,8 @@ class Camera:
     axes: tuple[str, ...]
     singles: tuple[str, ...] = ()
     pose: CameraPose | None = None
+    # Where its worker publishes (ZeroMQ); None: tcp://127.0.0.1 at DEFAULT_PORT + its index.
+    endpoint: str | None = None
 
     def calibration_path(self, site: Site) -> Path | None:
         if self.calibration is None:
@@ -221,6 +223,7 @@ _CAMERA_FIELDS = {
     "yaw_deg": float,
     "axes": list,
     "pose": dict,
+    "endpoint": str,
 }
 _POSE_FIELDS = {
     "x_m": float,
@@ -242,7 +245,20 @@ _OPTIONAL = {
     "board_rows",
     "board_cols",
     "board_gap_m",
+    "endpoint",
 }
+
+
+_ENDPOINT = re.compile(r"(tcp://[A-Za-z0-9.\-\[\]:*]+:\d{1,5}|ipc://\S+)")
+DEFAULT_PORT = 5600
+
+
+def camera_endpoint(site: Site, camera: Camera) -> str:
+    """Where the camera's worker publishes: its own endpoint, or one on this host."""
+    if camera.endpoint:
+        return camera.endpoint
+    index = [c.id for c in site.cameras].index(camera.id)
+    return f"tcp://127.0.0.1:{DEFAULT_PORT + 1 + index}"
 
 
 class _Reader:
@@ -479,6 +495,12 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
             r.problem(
                 "camera", i, None, f"{label}.pairs", f"camera '{name}' sees no pair or single"
             )
+        endpoint = e.get("endpoint")
+        if endpoint is not None and not _ENDPOINT.fullmatch(endpoint):
+            r.problem(
+                "camera", i, "endpoint", f"{label}.endpoint",
+                f"'{endpoint}' is not a ZeroMQ endpoint like tcp://192.168.1.20:5601",
+            )  # fmt: skip
         pose = None
         if "pose" in e:
             p = r.fields("pose", 0, e["pose"], _POSE_FIELDS, inline=("camera", i, "pose"))
@@ -497,6 +519,7 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
                     axes=tuple(axes),
                     singles=tuple(e.get("singles", [])),
                     pose=pose,
+                    endpoint=e.get("endpoint"),
                 )
             )
     if not cones:

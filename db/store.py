@@ -15,7 +15,7 @@ from pathlib import Path
 import sqlite_utils
 from sqlite_utils import Migrations
 
-from db.site import Site
+from db.site import Site, camera_endpoint
 from worker.calibration import Calibration
 
 DB_ENV = "TOPSIDE_DB"
@@ -99,6 +99,7 @@ def m002_boards(db: sqlite_utils.Database) -> None:
     table.add_column("board_rows", int, not_null_default=1)
     table.add_column("board_cols", int, not_null_default=1)
     table.add_column("board_gap_m", float, not_null_default=0.0)
+    db["cameras"].add_column("endpoint", str)
 
 
 def db_path(explicit: str | os.PathLike | None = None) -> Path:
@@ -155,6 +156,7 @@ def import_site(db: sqlite_utils.Database, site: Site) -> int:
                     "yaw_deg": cam.yaw_deg,
                     "axes": json.dumps(cam.axes),
                     "pose": json.dumps(asdict(cam.pose)) if cam.pose else None,
+                    "endpoint": camera_endpoint(site, cam),
                 }
             )
             path = cam.calibration_path(site)

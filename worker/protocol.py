@@ -1,0 +1,195 @@
+"""The wire format between workers, the hub and consoles (docs/protocol.md).
+
+Every message is a ZeroMQ multipart message of two frames: the topic (ASCII, e.g.
+b"meas.stern-a") and the body, a msgpack map with the schema version under "v". Never pickle:
+a message is data, and a decoder that meets garbage raises ProtocolError with one line saying
+what was wrong, so the hub can count it and carry on.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # a snapshot JPEG fits; anything larger is refused
+MAX_TOPIC_BYTES = 128
+MAX_ITEMS = 256  # pairs, ids, ... in one message
+
+KINDS = ("meas", "health", "snap", "cone", "alarm", "event", "session")
+SOURCE_STATES = ("opening", "live", "stalled", "reconnecting", "failed", "ended")
+
+
+class ProtocolError(ValueError):
+    pass
+
+
+def topic(kind: str, name: str) -> bytes:
+    return f"{kind}.{name}".encode("ascii")
+
+
+def encode(kind: str, name: str, body: dict[str, Any]) -> list[bytes]:
+    """The two frames of one message; numpy arrays and scalars become lists and numbers."""
+    payload = msgpack.packb({"v": SCHEMA_VERSION, **body}, default=_plain, use_bin_type=True)
+    return [topic(kind, name), payload]
+
+
+def _plain(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, tuple):
+        return list(o)
+    raise TypeError(f"cannot encode {type(o).__name__}")
+
+
+@dataclass(frozen=True)
+class Message:
+    kind: str
+    name: str  # the camera, cone, ... the topic names
+    body: dict[str, Any]
+
+
+def decode(frames: list[bytes]) -> Message:
+    """Checks the envelope and the schema of the kinds with one; raises ProtocolError."""
+    if len(frames) != 2:
+        raise ProtocolError(f"expected 2 frames (topic, body), got {len(frames)}")
+    raw_topic, payload = frames
+    if len(raw_topic) > MAX_TOPIC_BYTES:
+        raise ProtocolError(f"topic of {len(raw_topic)} bytes (at most {MAX_TOPIC_BYTES})")
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"message of {len(payload)} bytes (at most {MAX_MESSAGE_BYTES})")
+    try:
+        kind, _, name = raw_topic.decode("ascii").partition(".")
+    except UnicodeDecodeError:
+        raise ProtocolError("topic is not ASCII") from None
+    if kind not in KINDS or not name:
+        raise ProtocolError(f"unknown topic {raw_topic[:40]!r} (kinds: {', '.join(KINDS)})")
+    try:
+        body = msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=True,
+            max_bin_len=MAX_MESSAGE_BYTES,
+            max_str_len=64 * 1024,
+            max_array_len=4096,
+            max_map_len=4096,
+        )
+    except Exception as exc:  # msgpack raises several types for malformed input
+        raise ProtocolError(f"{kind}.{name}: body is not msgpack ({type(exc).__name__})") from None
+    if not isinstance(body, dict):
+        raise ProtocolError(f"{kind}.{name}: body is a {type(body).__name__}, not a map")
+    v = body.get("v")
+    if v != SCHEMA_VERSION:
+        raise ProtocolError(
+            f"{kind}.{name}: schema version {v!r}, this build reads {SCHEMA_VERSION}"
+        )
+    schema = SCHEMAS.get(kind)
+    if schema is not None:
+        _check(body, schema, f"{kind}.{name}")
+        if kind == "meas":
+            if len(body["pairs"]) > MAX_ITEMS:
+                raise ProtocolError(f"{kind}.{name}: {len(body['pairs'])} pairs")
+            for i, p in enumerate(body["pairs"]):
+                if not isinstance(p, dict):
+                    raise ProtocolError(f"{kind}.{name}: pairs[{i}] is not a map")
+                _check(p, PAIR_SCHEMA, f"{kind}.{name}: pairs[{i}]")
+                _vector(p, "offset_m", 3, f"{kind}.{name}: pairs[{i}]")
+                _vector(p, "cov_m2", 9, f"{kind}.{name}: pairs[{i}]")
+    return Message(kind, name, body)
+
+
+NUMBER = (int, float)
+MEAS_SCHEMA = {"camera": str, "seq": int, "frame": int, "t_s": NUMBER, "pairs": list}
+PAIR_SCHEMA = {
+    "pair": str,
+    "cone": str,
+    "offset_m": list,
+    "cov_m2": list,
+    "reproj_px": NUMBER,
+    "jacket_px": NUMBER,
+    "topside_px": NUMBER,
+}
+HEALTH_SCHEMA = {"camera": str, "seq": int, "t_s": NUMBER, "state": str, "fps": NUMBER}
+SCHEMAS = {"meas": MEAS_SCHEMA, "health": HEALTH_SCHEMA}
+
+
+def _check(body: dict, schema: dict, where: str) -> None:
+    for key, kind in schema.items():
+        if key not in body:
+            raise ProtocolError(f"{where}: field {key} missing")
+        value = body[key]
+        if isinstance(value, bool) or not isinstance(value, kind):
+            raise ProtocolError(f"{where}: field {key} is a {type(value).__name__}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ProtocolError(f"{where}: field {key} is {value}")
+
+
+def _vector(body: dict, key: str, n: int, where: str) -> None:
+    v = body[key]
+    if len(v) != n or not all(isinstance(x, NUMBER) and not isinstance(x, bool) for x in v):
+        raise ProtocolError(f"{where}: field {key} must be {n} numbers")
+    if not all(math.isfinite(x) for x in v):
+        raise ProtocolError(f"{where}: field {key} is not finite")
+
+
+# ---------------------------------------------------------------- bodies
+
+
+def pair_body(m) -> dict[str, Any]:
+    """One worker.measure.PairMeasurement as a map of the meas message."""
+    return {
+        "pair": m.pair,
+        "cone": m.cone,
+        "offset_m": [float(x) for x in m.offset_m],
+        "cov_m2": [float(x) for x in np.asarray(m.cov_m2).reshape(9)],
+        "local_m": [float(x) for x in m.local_m],
+        "jacket_px": float(m.jacket_px),
+        "topside_px": float(m.topside_px),
+        "reproj_px": float(m.reproj_px),
+        "solution": m.solution,
+        "method": m.method,
+    }
+
+
+@dataclass(frozen=True)
+class WireMeasurement:
+    """A pair measurement as the hub receives it: what the cone tracker and the store need."""
+
+    t_s: float
+    frame: int
+    camera: str
+    pair: str
+    cone: str
+    offset_m: np.ndarray
+    cov_m2: np.ndarray
+    reproj_px: float
+    jacket_px: float
+    topside_px: float
+    solution: str
+
+
+def measurements(msg: Message) -> list[WireMeasurement]:
+    """The pair measurements of a decoded meas message."""
+    b = msg.body
+    return [
+        WireMeasurement(
+            t_s=float(b["t_s"]),
+            frame=int(b["frame"]),
+            camera=b["camera"],
+            pair=p["pair"],
+            cone=p["cone"],
+            offset_m=np.array(p["offset_m"], dtype=np.float64),
+            cov_m2=np.array(p["cov_m2"], dtype=np.float64).reshape(3, 3),
+            reproj_px=float(p["reproj_px"]),
+            jacket_px=float(p["jacket_px"]),
+            topside_px=float(p["topside_px"]),
+            solution=str(p.get("solution", "")),
+        )
+        for p in b["pairs"]
+    ]
