@@ -317,6 +317,43 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- live: hub, worker -------------------------------------------------------------------------
+
+SITE_ENV = "TOPSIDE_SITE"
+
+
+def _load_site(args: argparse.Namespace):
+    """The site file of --site, else $TOPSIDE_SITE; problems as one block, then what to do."""
+    import os
+
+    from db.site import SiteError, parse_site
+
+    path = args.site or os.environ.get(SITE_ENV)
+    if not path:
+        raise UserError(f"name the site file with --site FILE or ${SITE_ENV}")
+    try:
+        return parse_site(path)
+    except SiteError as exc:
+        raise UserError(
+            f"{exc}\nfix the site file and start again (`topside site check`)"
+        ) from None
+
+
+def cmd_hub(args: argparse.Namespace) -> int:
+    from console.hub import run_hub
+
+    site = _load_site(args)
+    return run_hub(
+        site,
+        args.db,
+        publish=args.publish,
+        connect=args.connect,
+        bind=args.bind,
+        new_session=args.new_session,
+        seconds=args.seconds,
+    )
+
+
 def cmd_marker_size(args: argparse.Namespace) -> int:
     from worker.geometry import marker_size_px
 
@@ -501,6 +538,38 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration", type=_positive, default=8.0, help="seconds to render (default 8)"
     )
     demo.add_argument("--out", type=Path, help="working folder (default: a new temporary one)")
+
+    hub = add(
+        "hub",
+        cmd_hub,
+        "subscribe to every worker, track the cones, record, republish for consoles",
+        "The headless hub (systemd: topside-hub.service): subscribes to the workers of the site "
+        "(each camera's endpoint, docs/protocol.md), tracks the cones, records the session into "
+        "the store and republishes the state for consoles, the last value of every topic kept "
+        "for those that join late. An open session of the site is resumed. Stops on SIGTERM or "
+        "Ctrl-C after writing what it holds.",
+        uses_store=True,
+    )
+    hub.add_argument("--site", help=f"site file (default ${SITE_ENV})")
+    hub.add_argument(
+        "--publish",
+        default="tcp://127.0.0.1:5600",
+        help="where consoles subscribe (default tcp://127.0.0.1:5600)",
+    )
+    hub.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="a worker endpoint to subscribe to (repeatable; default: every camera of the site)",
+    )
+    hub.add_argument(
+        "--bind",
+        action="append",
+        metavar="ENDPOINT",
+        help="also bind a subscriber here for workers that connect (worker --connect)",
+    )
+    hub.add_argument("--new-session", action="store_true", help="start a new session")
+    hub.add_argument("--seconds", type=_positive, help="stop after this long (tests, demos)")
 
     ms = add(
         "marker-size",

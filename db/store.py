@@ -102,6 +102,98 @@ def m002_boards(db: sqlite_utils.Database) -> None:
     db["cameras"].add_column("endpoint", str)
 
 
+@migrations()
+def m003_sessions(db: sqlite_utils.Database) -> None:
+    """Recording: sessions; raw pair measurements and health apart from the derived cone
+    offsets, alarms and events (thesis C.1). Times are capture times, Unix seconds."""
+    db["sessions"].create(
+        {
+            "id": int,
+            "site_id": int,
+            "name": str,
+            "started_s": float,
+            "ended_s": float,
+            "host": str,
+            "software": str,
+        },
+        pk="id",
+        foreign_keys=[("site_id", "sites", "id")],
+    )
+    session = [("session_id", "sessions", "id")]
+    db["pair_measurements"].create(
+        {
+            "session_id": int,
+            "t_s": float,
+            "frame": int,
+            "camera": str,
+            "seq": int,
+            "pair": str,
+            "cone": str,
+            "dx_m": float,
+            "dy_m": float,
+            "dz_m": float,
+            "cov_m2": str,  # JSON, 9 numbers row by row
+            "reproj_px": float,
+            "jacket_px": float,
+            "topside_px": float,
+            "solution": str,
+            "received_s": float,
+        },
+        foreign_keys=session,
+    )
+    db["cone_offsets"].create(
+        {
+            "session_id": int,
+            "t_s": float,
+            "frame": int,
+            "cone": str,
+            "dx_m": float,
+            "dy_m": float,
+            "dz_m": float,
+            "sx_m": float,
+            "sy_m": float,
+            "sz_m": float,
+            "heading_deg": float,
+            "clearance_m": float,
+            "quality": str,
+            "cameras": str,
+            "rejected": str,
+        },
+        foreign_keys=session,
+    )
+    db["health_samples"].create(
+        {
+            "session_id": int,
+            "t_s": float,
+            "camera": str,
+            "seq": int,
+            "state": str,
+            "fps": float,
+            "proc_ms_p50": float,
+            "proc_ms_p99": float,
+            "frames": int,
+            "dropped": int,
+            "last_error": str,
+            "body": str,  # the whole heartbeat, JSON
+            "received_s": float,
+        },
+        foreign_keys=session,
+    )
+    db["events"].create(
+        {
+            "session_id": int,
+            "t_s": float,
+            "kind": str,
+            "source": str,
+            "text": str,
+            "data": str,
+        },
+        foreign_keys=session,
+    )
+    for table in ("pair_measurements", "cone_offsets", "health_samples", "events"):
+        db[table].create_index(["session_id", "t_s"])
+
+
 def db_path(explicit: str | os.PathLike | None = None) -> Path:
     """The store named by --db, else $TOPSIDE_DB, else ./topside.sqlite."""
     return Path(explicit or os.environ.get(DB_ENV) or DEFAULT_DB)

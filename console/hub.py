@@ -1,0 +1,338 @@
+"""The hub: subscribes to every worker of the site, tracks the cones, records everything and
+republishes the state for any number of consoles.
+
+    workers --PUB/SUB--> hub --XPUB--> consoles
+                          |
+                          +--> SQLite (sessions, raw pairs, cones, health, events)
+
+Recording never depends on a console: the hub runs headless (systemd/topside-hub.service) and a
+console that joins late gets the last message of every topic at once (a last-value cache on the
+XPUB socket). Measurements are tracked by capture time: the hub waits `latency_s` for the
+cameras of an epoch to arrive, then runs the epoch through console.cones.ConeTracker.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zmq
+
+from console.cones import ConeState, ConeTracker, epochs
+from db.record import Recorder, open_session, site_id_for
+from db.site import Site, camera_endpoint
+from db.store import db_path, open_store
+from worker import notify, protocol
+from worker.protocol import ProtocolError, WireMeasurement
+
+log = logging.getLogger("topside.hub")
+
+DEFAULT_PUBLISH = "tcp://127.0.0.1:5600"
+LATENCY_S = 0.05  # wait this long past a capture time for the other cameras of its epoch
+STALE_S = 2.0  # no heartbeat for this long: the hub reports the camera lost
+SESSION_EVERY_S = 1.0
+ERROR_LOG_EVERY_S = 5.0
+
+
+@dataclass
+class CameraView:
+    """What the hub knows of one worker."""
+
+    last_heartbeat_s: float | None = None  # hub clock
+    last_meas_s: float | None = None
+    last_seq: dict[str, int] = field(default_factory=dict)  # per kind
+    lost_messages: int = 0
+    lost: bool = False
+    health: dict | None = None
+
+
+@dataclass
+class HubStats:
+    received: int = 0
+    decode_errors: int = 0
+    late: int = 0
+    cone_states: int = 0
+    last_error: str | None = None
+
+
+class Hub:
+    def __init__(
+        self,
+        site: Site,
+        store: str | os.PathLike | None = None,
+        *,
+        publish: str = DEFAULT_PUBLISH,
+        connect: list[str] | None = None,
+        bind: list[str] | None = None,
+        new_session: bool = False,
+        latency_s: float = LATENCY_S,
+        window_s: float = 1.0 / 30.0,
+    ):
+        self.site = site
+        self.store_path = db_path(store)
+        self.db = open_store(self.store_path)
+        self.site_id = site_id_for(self.db, site)
+        self.session_id, self.resumed = open_session(self.db, self.site_id, new=new_session)
+        self.recorder = Recorder(self.db, self.session_id)
+        self.tracker = ConeTracker(site)
+        self.latency_s = latency_s
+        self.window_s = window_s
+        self.connect = connect if connect is not None else [
+            camera_endpoint(site, c) for c in site.cameras
+        ]  # fmt: skip
+        self.bind = bind or []
+        self.publish_endpoint = publish
+        self.cameras = {c.id: CameraView() for c in site.cameras}
+        self.stats = HubStats()
+        self.cache: dict[bytes, list[bytes]] = {}
+        self.buffer: list[tuple[WireMeasurement, int, float]] = []
+        self.horizon_s = -math.inf  # capture time up to which epochs have been tracked
+        self._last_session_s = 0.0
+        self._last_error_log_s = 0.0
+        self.ctx = zmq.Context.instance()
+        self.sub = self.ctx.socket(zmq.SUB)
+        self.sub.setsockopt(zmq.LINGER, 0)
+        self.sub.setsockopt(zmq.RCVHWM, 100_000)
+        self.sub.setsockopt(zmq.MAXMSGSIZE, protocol.MAX_MESSAGE_BYTES + 1024)
+        for kind in (b"meas.", b"health.", b"snap."):
+            self.sub.setsockopt(zmq.SUBSCRIBE, kind)
+        for ep in self.connect:
+            self.sub.connect(ep)
+        for ep in self.bind:
+            self.sub.bind(ep)
+        self.pub = self.ctx.socket(zmq.XPUB)
+        self.pub.setsockopt(zmq.LINGER, 0)
+        self.pub.setsockopt(zmq.XPUB_VERBOSE, 1)
+        self.pub.setsockopt(zmq.SNDHWM, 10_000)
+        self.pub.bind(publish)
+        now = time.time()
+        text = "hub resumed the session" if self.resumed else "hub started a new session"
+        self.recorder.event(
+            now, "hub", "hub", text, {"pid": os.getpid(), "store": str(self.store_path)}
+        )
+
+    # ------------------------------------------------------------ the loop
+
+    def run(self, stop: threading.Event | None = None, seconds: float | None = None) -> None:
+        stop = stop or threading.Event()
+        poller = zmq.Poller()
+        poller.register(self.sub, zmq.POLLIN)
+        poller.register(self.pub, zmq.POLLIN)
+        notify.notify("READY=1", f"STATUS=recording session {self.session_id}")
+        end = None if seconds is None else time.monotonic() + seconds
+        last_watchdog = 0.0
+        try:
+            while not stop.is_set() and (end is None or time.monotonic() < end):
+                events = dict(poller.poll(20))
+                if self.sub in events:
+                    self._drain_sub()
+                if self.pub in events:
+                    self._subscriptions()
+                self.tick(time.time())
+                if time.monotonic() - last_watchdog > 1.0:
+                    last_watchdog = time.monotonic()
+                    notify.notify("WATCHDOG=1", f"STATUS={self.status_line()}")
+        finally:
+            self.close()
+
+    def _drain_sub(self, limit: int = 5000) -> None:
+        for _ in range(limit):
+            try:
+                frames = self.sub.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            self.handle(frames, time.time())
+
+    def _subscriptions(self) -> None:
+        """A console subscribed: send it the last value of every topic it asked for."""
+        while True:
+            try:
+                frame = self.pub.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            if frame[:1] == b"\x01":
+                prefix = frame[1:]
+                for topic, msg in list(self.cache.items()):
+                    if topic.startswith(prefix):
+                        self.pub.send_multipart(msg)
+
+    # ------------------------------------------------------------ messages
+
+    def handle(self, frames: list[bytes], received_s: float) -> None:
+        self.stats.received += 1
+        try:
+            msg = protocol.decode(frames)
+        except ProtocolError as exc:
+            self._decode_error(str(exc), received_s)
+            return
+        if msg.kind not in ("meas", "health", "snap"):
+            return
+        view = self.cameras.get(msg.name)
+        if view is None:
+            self._decode_error(f"{msg.kind}.{msg.name}: camera not in the site", received_s)
+            return
+        body = msg.body
+        seq = body.get("seq")
+        if isinstance(seq, int):
+            last = view.last_seq.get(msg.kind)
+            if last is not None and seq > last + 1:
+                view.lost_messages += seq - last - 1
+            elif last is not None and seq < last:
+                self.recorder.event(received_s, "worker", msg.name, "worker restarted")
+            view.last_seq[msg.kind] = seq
+        if view.lost:
+            view.lost = False
+            self.recorder.event(received_s, "camera", msg.name, f"camera {msg.name} is back")
+        if msg.kind == "meas":
+            view.last_meas_s = received_s
+            for m in protocol.measurements(msg):
+                self.recorder.pair(m, seq, received_s)
+                if m.t_s <= self.horizon_s:
+                    self.stats.late += 1  # recorded raw; too late for its epoch
+                else:
+                    self.buffer.append((m, seq, received_s))
+        elif msg.kind == "health":
+            view.last_heartbeat_s = received_s
+            view.health = body
+            self.recorder.health(body, received_s)
+            self._publish("health", msg.name, {**body, "hub_age_s": 0.0, "lost": False})
+        else:
+            self.cache[frames[0]] = frames
+            self.pub.send_multipart(frames)
+
+    def _decode_error(self, text: str, now: float) -> None:
+        self.stats.decode_errors += 1
+        self.stats.last_error = text
+        if now - self._last_error_log_s > ERROR_LOG_EVERY_S:
+            self._last_error_log_s = now
+            self.recorder.event(
+                now, "bad-message", "hub", text, {"count": self.stats.decode_errors}
+            )
+            log.warning("bad message (%d so far): %s", self.stats.decode_errors, text)
+
+    def _publish(self, kind: str, name: str, body: dict) -> None:
+        frames = protocol.encode(kind, name, body)
+        self.cache[frames[0]] = frames
+        self.pub.send_multipart(frames)
+
+    # ------------------------------------------------------------ time passing
+
+    def tick(self, now: float) -> list[ConeState]:
+        """Tracks the epochs whose cameras have had time to arrive, watches the heartbeats,
+        flushes the recorder when due."""
+        states = self._track(now - self.latency_s)
+        for name, view in self.cameras.items():
+            if view.last_heartbeat_s is None or view.lost:
+                continue
+            if now - view.last_heartbeat_s > STALE_S:
+                view.lost = True
+                text = f"camera {name}: no heartbeat for {now - view.last_heartbeat_s:.1f} s"
+                self.recorder.event(now, "camera", name, text)
+                last = view.health or {"camera": name, "seq": -1, "t_s": now, "fps": 0.0}
+                age_s = now - view.last_heartbeat_s
+                lost = {**last, "state": "lost", "lost": True, "hub_age_s": age_s}
+                self._publish("health", name, lost)
+        if self.recorder.due():
+            result = self.recorder.flush()
+            if result.error:
+                self.stats.last_error = result.error
+                if now - self._last_error_log_s > ERROR_LOG_EVERY_S:
+                    self._last_error_log_s = now
+                    log.error("%s (%d rows kept in memory)", result.error, result.pending)
+        if now - self._last_session_s >= SESSION_EVERY_S:
+            self._last_session_s = now
+            self._publish("session", "current", self.session_body(now))
+        return states
+
+    def _track(self, horizon_s: float) -> list[ConeState]:
+        ready = [b for b in self.buffer if b[0].t_s <= horizon_s]
+        if not ready:
+            return []
+        self.buffer = [b for b in self.buffer if b[0].t_s > horizon_s]
+        out: list[ConeState] = []
+        for group in epochs([m for m, _, _ in ready], self.window_s):
+            for state in self.tracker.step(group):
+                out.append(state)
+                self.recorder.cone(state)
+                self._publish("cone", state.cone, cone_body(state))
+        self.horizon_s = max(self.horizon_s, max(m.t_s for m, _, _ in ready))
+        self.stats.cone_states += len(out)
+        return out
+
+    def session_body(self, now: float) -> dict:
+        try:
+            size = sum(
+                Path(f"{self.store_path}{s}").stat().st_size
+                for s in ("", "-wal")
+                if Path(f"{self.store_path}{s}").exists()
+            )
+        except OSError:
+            size = -1
+        return {
+            "session": self.session_id,
+            "resumed": self.resumed,
+            "recording": True,
+            "t_s": now,
+            "rows_written": self.recorder.written,
+            "rows_pending": self.recorder.pending_rows,
+            "rows_dropped": self.recorder.dropped,
+            "store_bytes": size,
+            "store": str(self.store_path),
+            "received": self.stats.received,
+            "decode_errors": self.stats.decode_errors,
+            "late": self.stats.late,
+            "last_error": self.stats.last_error,
+            "lost_messages": {k: v.lost_messages for k, v in self.cameras.items()},
+        }
+
+    def status_line(self) -> str:
+        return (
+            f"session {self.session_id}: {self.recorder.written} rows, "
+            f"{self.stats.decode_errors} bad messages"
+        )
+
+    def close(self) -> None:
+        for _ in range(3):
+            if not self.recorder.flush().error:
+                break
+            time.sleep(0.2)
+        self.recorder.event(time.time(), "hub", "hub", "hub stopped")
+        self.recorder.flush()
+        self.sub.close(0)
+        self.pub.close(0)
+        self.db.conn.close()
+
+
+def cone_body(s: ConeState) -> dict:
+    return {
+        "cone": s.cone,
+        "t_s": s.t_s,
+        "frame": s.frame,
+        "offset_m": [float(x) for x in s.offset_m],
+        "sigma_m": [float(x) for x in s.sigma_m],
+        "quality": s.quality,
+        "heading_deg": s.heading_deg if math.isfinite(s.heading_deg) else None,
+        "tilt_deg": list(s.tilt_deg) if s.tilt_deg else None,
+        "clearance_m": s.clearance_m,
+        "travel_m": s.travel_m,
+        "entered": s.entered,
+        "cameras": list(s.cameras),
+        "rejected": list(s.rejected),
+    }
+
+
+def run_hub(site: Site, store, **kw) -> int:
+    """`topside hub`: runs until SIGTERM or SIGINT, then flushes and exits 0."""
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    seconds = kw.pop("seconds", None)
+    hub = Hub(site, store, **kw)
+    hub.run(stop, seconds=seconds)
+    return 0

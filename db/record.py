@@ -1,0 +1,191 @@
+"""Recording a session into the store: batched writes, and nothing lost when a write fails.
+
+The hub hands every row to a `Recorder`; it writes them in one transaction per batch (a quarter
+of a second, or 2000 rows). When a write fails (disk full, the store locked by a long reader)
+the batch stays in memory and is tried again at the next flush; the error is returned for the
+alarm, and only beyond MAX_PENDING rows, the oldest raw rows are dropped, counted and said.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import sqlite3
+import time
+from dataclasses import dataclass, field
+
+import sqlite_utils
+
+from db.site import Site
+from db.store import import_site
+from worker import software_version
+
+FLUSH_S = 0.25
+FLUSH_ROWS = 2000
+MAX_PENDING = 2_000_000  # rows held in memory while the store cannot be written
+
+
+def site_id_for(db: sqlite_utils.Database, site: Site) -> int:
+    """The stored site with this exact TOML, imported now if there is none."""
+    text = site.path.read_text()
+    rows = list(db["sites"].rows_where("toml = ?", [text], order_by="id desc", limit=1))
+    return int(rows[0]["id"]) if rows else import_site(db, site)
+
+
+def open_session(db: sqlite_utils.Database, site_id: int, new: bool = False) -> tuple[int, bool]:
+    """The site's open session (one not ended), resumed; or a new one. Returns (id, resumed)."""
+    if not new:
+        rows = list(
+            db["sessions"].rows_where(
+                "site_id = ? and ended_s is null", [site_id], order_by="id desc", limit=1
+            )
+        )
+        if rows:
+            return int(rows[0]["id"]), True
+    row = {
+        "site_id": site_id,
+        "name": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+        "started_s": time.time(),
+        "ended_s": None,
+        "host": socket.gethostname(),
+        "software": software_version(),
+    }
+    return int(db["sessions"].insert(row).last_pk), False
+
+
+def end_session(db: sqlite_utils.Database, session_id: int) -> None:
+    db["sessions"].update(session_id, {"ended_s": time.time()})
+
+
+PAIR_COLUMNS = (
+    "session_id", "t_s", "frame", "camera", "seq", "pair", "cone", "dx_m", "dy_m", "dz_m",
+    "cov_m2", "reproj_px", "jacket_px", "topside_px", "solution", "received_s",
+)  # fmt: skip
+CONE_COLUMNS = (
+    "session_id", "t_s", "frame", "cone", "dx_m", "dy_m", "dz_m", "sx_m", "sy_m", "sz_m",
+    "heading_deg", "clearance_m", "quality", "cameras", "rejected",
+)  # fmt: skip
+HEALTH_COLUMNS = (
+    "session_id", "t_s", "camera", "seq", "state", "fps", "proc_ms_p50", "proc_ms_p99",
+    "frames", "dropped", "last_error", "body", "received_s",
+)  # fmt: skip
+EVENT_COLUMNS = ("session_id", "t_s", "kind", "source", "text", "data")
+TABLES = {
+    "pair_measurements": PAIR_COLUMNS,
+    "cone_offsets": CONE_COLUMNS,
+    "health_samples": HEALTH_COLUMNS,
+    "events": EVENT_COLUMNS,
+}
+
+
+@dataclass
+class FlushResult:
+    written: int = 0
+    pending: int = 0
+    error: str | None = None  # one line: what failed
+    dropped: int = 0
+
+
+@dataclass
+class Recorder:
+    db: sqlite_utils.Database
+    session_id: int
+    flush_s: float = FLUSH_S
+    flush_rows: int = FLUSH_ROWS
+    pending: dict[str, list[tuple]] = field(default_factory=lambda: {t: [] for t in TABLES})
+    last_flush_s: float = field(default_factory=time.monotonic)
+    written: int = 0
+    dropped: int = 0
+
+    def _add(self, table: str, row: tuple) -> None:
+        self.pending[table].append(row)
+
+    def pair(self, m, seq: int, received_s: float) -> None:
+        cov = json.dumps([round(float(x), 12) for x in m.cov_m2.reshape(9)])
+        d = m.offset_m
+        self._add(
+            "pair_measurements",
+            (self.session_id, m.t_s, m.frame, m.camera, seq, m.pair, m.cone, float(d[0]),
+             float(d[1]), float(d[2]), cov, m.reproj_px, m.jacket_px, m.topside_px, m.solution,
+             received_s),
+        )  # fmt: skip
+
+    def cone(self, s) -> None:
+        d, sig = s.offset_m, s.sigma_m
+        heading = s.heading_deg if s.heading_deg == s.heading_deg else None  # nan -> NULL
+        self._add(
+            "cone_offsets",
+            (self.session_id, s.t_s, s.frame, s.cone, float(d[0]), float(d[1]), float(d[2]),
+             float(sig[0]), float(sig[1]), float(sig[2]), heading, s.clearance_m, s.quality,
+             " ".join(s.cameras), " ".join(s.rejected)),
+        )  # fmt: skip
+
+    def health(self, body: dict, received_s: float) -> None:
+        self._add(
+            "health_samples",
+            (self.session_id, float(body["t_s"]), body["camera"], int(body["seq"]),
+             body["state"], float(body["fps"]), _num(body.get("proc_ms_p50")),
+             _num(body.get("proc_ms_p99")), _int(body.get("frames")), _int(body.get("dropped")),
+             _str(body.get("last_error")), json.dumps(body, default=str), received_s),
+        )  # fmt: skip
+
+    def event(self, t_s: float, kind: str, source: str, text: str, data=None) -> None:
+        payload = None if data is None else json.dumps(data, default=str)
+        self._add("events", (self.session_id, t_s, kind, source, text, payload))
+
+    @property
+    def pending_rows(self) -> int:
+        return sum(len(v) for v in self.pending.values())
+
+    def due(self) -> bool:
+        return (
+            self.pending_rows >= self.flush_rows
+            or time.monotonic() - self.last_flush_s >= self.flush_s
+        )
+
+    def flush(self) -> FlushResult:
+        """Writes everything pending in one transaction; on failure keeps it for the next try."""
+        self.last_flush_s = time.monotonic()
+        n = self.pending_rows
+        if n == 0:
+            return FlushResult()
+        conn = self.db.conn
+        try:
+            with conn:  # one transaction: all of the batch or none of it
+                for table, rows in self.pending.items():
+                    if rows:
+                        cols = TABLES[table]
+                        marks = ", ".join("?" * len(cols))
+                        conn.executemany(
+                            f"insert into {table} ({', '.join(cols)}) values ({marks})", rows
+                        )
+        except sqlite3.Error as exc:
+            dropped = self._shed()
+            return FlushResult(0, self.pending_rows, f"store write failed: {exc}", dropped)
+        for rows in self.pending.values():
+            rows.clear()
+        self.written += n
+        return FlushResult(written=n)
+
+    def _shed(self) -> int:
+        """Beyond MAX_PENDING rows, the oldest raw pair rows go first (cones stay)."""
+        over = self.pending_rows - MAX_PENDING
+        if over <= 0:
+            return 0
+        rows = self.pending["pair_measurements"]
+        k = min(over, len(rows))
+        del rows[:k]
+        self.dropped += k
+        return k
+
+
+def _num(v) -> float | None:
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else None
+
+
+def _int(v) -> int | None:
+    return int(v) if isinstance(v, int) and not isinstance(v, bool) else None
+
+
+def _str(v) -> str | None:
+    return None if v is None else str(v)[:500]
