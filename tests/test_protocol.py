@@ -1,0 +1,104 @@
+"""The wire format: what is encoded decodes to the same; garbage, truncation, oversize and wrong
+versions raise ProtocolError with one line, never anything else."""
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from worker import protocol
+from worker.protocol import ProtocolError
+
+
+def meas_body(**over) -> dict:
+    body = {
+        "camera": "cam1",
+        "seq": 3,
+        "frame": 7,
+        "t_s": 1.7e9,
+        "pairs": [
+            {
+                "pair": "a1",
+                "cone": "A",
+                "offset_m": np.array([0.1, -0.2, 1.5]),
+                "cov_m2": (np.eye(3) * 1e-6).reshape(9),
+                "reproj_px": 0.1,
+                "jacket_px": 80.0,
+                "topside_px": 81.0,
+            }
+        ],
+    }
+    body.update(over)
+    return body
+
+
+def test_a_measurement_round_trips():
+    msg = protocol.decode(protocol.encode("meas", "cam1", meas_body()))
+    assert (msg.kind, msg.name) == ("meas", "cam1")
+    (m,) = protocol.measurements(msg)
+    assert m.camera == "cam1" and m.frame == 7 and m.t_s == 1.7e9
+    assert np.allclose(m.offset_m, [0.1, -0.2, 1.5]) and m.cov_m2.shape == (3, 3)
+
+
+@pytest.mark.parametrize(
+    "frames, words",
+    [
+        ([b"meas.cam1"], "expected 2 frames"),
+        ([b"meas.cam1", b"x", b"y"], "expected 2 frames"),
+        ([b"nope.cam1", msgpack.packb({"v": 1})], "unknown topic"),
+        ([b"meas.cam1", b"\xc1\xc1"], "not msgpack"),
+        ([b"meas.cam1", msgpack.packb([1, 2])], "not a map"),
+        ([b"meas.cam1", msgpack.packb({"v": 99})], "schema version 99"),
+        ([b"meas.cam1", b"\x00" * (protocol.MAX_MESSAGE_BYTES + 1)], "at most"),
+        ([b"m" * 200, b""], "topic of 200 bytes"),
+    ],
+)
+def test_bad_envelopes_are_named(frames, words):
+    with pytest.raises(ProtocolError, match=words):
+        protocol.decode(frames)
+
+
+@pytest.mark.parametrize(
+    "body, words",
+    [
+        (meas_body(seq="3"), "field seq is a str"),
+        (meas_body(t_s=float("nan")), "field t_s is nan"),
+        (meas_body(pairs=[{"pair": "a1"}]), r"pairs\[0\]: field cone missing"),
+        (meas_body(pairs=[5]), r"pairs\[0\] is not a map"),
+    ],
+)
+def test_bad_fields_are_named(body, words):
+    frames = protocol.encode("meas", "cam1", body)
+    with pytest.raises(ProtocolError, match=words):
+        protocol.decode(frames)
+
+
+def test_a_short_offset_vector_is_refused():
+    body = meas_body()
+    body["pairs"][0]["offset_m"] = [0.1, 0.2]
+    with pytest.raises(ProtocolError, match="offset_m must be 3 numbers"):
+        protocol.decode(protocol.encode("meas", "cam1", body))
+
+
+@settings(max_examples=400, deadline=None)
+@given(topic=st.binary(max_size=40), body=st.binary(max_size=300))
+def test_random_bytes_never_raise_anything_but_protocol_errors(topic, body):
+    try:
+        protocol.decode([topic, body])
+    except ProtocolError as exc:
+        assert "\n" not in str(exc)
+
+
+@settings(max_examples=300, deadline=None)
+@given(cut=st.integers(min_value=0, max_value=400), flip=st.integers(min_value=0, max_value=400))
+def test_truncated_or_flipped_messages_are_refused_cleanly(cut, flip):
+    topic, payload = protocol.encode("meas", "cam1", meas_body())
+    damaged = bytearray(payload[: min(cut, len(payload))] if cut < len(payload) else payload)
+    if damaged and flip < len(damaged):
+        damaged[flip] ^= 0xFF
+    try:
+        msg = protocol.decode([topic, bytes(damaged)])
+    except ProtocolError:
+        return
+    protocol.measurements(msg)  # what passes the checks is usable
