@@ -53,6 +53,8 @@ def test_pair_offset_and_what_else_is_in_view():
     m = result.pairs[0]
     np.testing.assert_allclose(m.offset_m, [0.2, 0.0, 0.3], atol=0.01)
     assert m.sigma_m[1] > 3 * m.sigma_m[0]  # y is this camera's depth
+    assert (m.jacket_markers_seen, m.topside_markers_seen) == (1, 1)
+    assert m.solution.endswith(" E:2/2 M:1/1+1/1")
     assert result.foreign_ids == [3]
     assert result.unknown_ids == [42]
     assert result.duplicate_ids == []

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from db.site import Camera, Site
+from db.site import Camera, Pair, Site
 from worker.calibration import Calibration
 from worker.detect import Detection, detect, make_detector, to_gray
 from worker.edges import refine_detection
@@ -17,9 +17,11 @@ from worker.geometry import (
     camera_rotation,
     covariance_to_vessel,
     local_to_vessel,
+    marker_object_points,
     marker_to_local,
 )
-from worker.pose import MarkerPose, solve_marker, solve_pair_joint, solve_pair_separate
+from worker.pose import MarkerPose, solve_pair_joint, solve_pair_separate, solve_target
+from worker.targets import pair_target_corners_m
 
 METHODS = ("joint", "marker")
 CORNERS = ("edges", "subpix")
@@ -37,16 +39,19 @@ class PairMeasurement:
     offset_m: np.ndarray  # (3,) dx, dy, dz in vessel axes, from the set-down position
     cov_m2: np.ndarray  # 3x3, vessel axes
     local_m: np.ndarray  # (3,) x', y' (depth), z' in the camera's pair frame
-    jacket_px: float  # side lengths in px
+    jacket_px: float  # side lengths in px (for a board: the mean of the markers seen)
     topside_px: float
-    jacket_area_px2: float
+    jacket_area_px2: float  # for a board: the mean of the markers seen
     topside_area_px2: float
     reproj_px: float
-    # The choices made: joint solve, jacket and topside pose, corners from edges, e.g.
-    # "J:clear W:prior/0 S:unresolved/1 E:2/2"
+    # The choices made: joint solve, jacket and topside pose, corners from edges (markers
+    # refined / seen), markers seen of each target, e.g.
+    # "J:clear W:prior/0 S:unresolved/1 E:7/7 M:3/4+4/4"
     solution: str
     method: str
-    roll_deg: float = 0.0  # topside marker turned in its plane against the jacket marker
+    roll_deg: float = 0.0  # topside target turned in its plane against the jacket target
+    jacket_markers_seen: int = 1  # markers of the target the pose came from (of rows x cols)
+    topside_markers_seen: int = 1
 
     @property
     def sigma_m(self) -> np.ndarray:
@@ -101,6 +106,8 @@ class CameraMeasurer:
         self.detector = make_detector(site.dictionary)
         self.module_count = self.detector.getDictionary().markerSize + 2  # bits and border
         self.pairs = [site.pair(p) for p in camera.pairs]
+        # marker id -> its corners in its target's frame, for every marker of every pair here
+        self._target_m = {p.id: pair_target_corners_m(p) for p in self.pairs}
         self.singles = [site.single(s) for s in camera.singles]
         self.expected_ids = {m for p in self.pairs for m in p.marker_ids}
         self.expected_ids |= {s.marker for s in self.singles}
@@ -116,13 +123,34 @@ class CameraMeasurer:
         return None
 
     def _solve(self, det: Detection, size_m: float, frame: int, partner: MarkerPose | None):
+        """One lone marker's pose (a single, or a 1 x 1 target)."""
+        return self._solve_target(det.marker_id, [det], None, size_m, frame, partner)
+
+    def _solve_target(
+        self,
+        target_id: int,
+        dets: list[Detection],
+        corners_m: dict[int, np.ndarray] | None,
+        size_m: float,
+        frame: int,
+        partner: MarkerPose | None,
+        markers_total: int = 1,
+    ) -> MarkerPose:
+        """A target's pose from its markers seen; priors are kept per target (its first id),
+        so a board's prior survives whichever of its markers is hidden."""
         K, dist = self.calibration.K, self.calibration.dist
-        prior = self._prior_normal(det.marker_id, frame)
+        prior = self._prior_normal(target_id, frame)
         if prior is None and partner is not None and partner.reason == "clear":
             prior = partner.pose.normal
-        pose = solve_marker(det.marker_id, det.corners_px, size_m, K, dist, prior)
+        if corners_m is None:
+            objects = [marker_object_points(size_m)]
+        else:
+            objects = [corners_m[d.marker_id] for d in dets]
+        pose = solve_target(
+            target_id, [d.corners_px for d in dets], objects, size_m, K, dist, prior, markers_total
+        )
         if pose.reason == "clear":  # a choice made by the prior must not renew the prior
-            self._prior[det.marker_id] = (frame, pose.pose.normal)
+            self._prior[target_id] = (frame, pose.pose.normal)
         return pose
 
     def measure(self, image: np.ndarray, t_s: float, frame: int) -> FrameResult:
@@ -147,8 +175,10 @@ class CameraMeasurer:
         result.foreign_ids = sorted(i for i in by_id if i in self.foreign_ids)
         unique = {i: ds[0] for i, ds in by_id.items() if len(ds) == 1}
         for pair in self.pairs:
-            dw, ds = unique.get(pair.jacket_marker), unique.get(pair.topside_marker)
-            if dw is None or ds is None:
+            # A target counts when any of its markers is seen (once): the pose comes from those.
+            dw = [unique[i] for i in pair.jacket_ids if i in unique]
+            ds = [unique[i] for i in pair.topside_ids if i in unique]
+            if not dw or not ds:
                 continue
             result.pairs.append(self._measure_pair(pair, dw, ds, t_s, frame))
         for single in self.singles:
@@ -157,12 +187,19 @@ class CameraMeasurer:
                 result.singles.append(self._measure_single(single, det, t_s, frame))
         return result
 
-    def _measure_pair(self, pair, dw: Detection, ds: Detection, t_s: float, frame: int):
+    def _measure_pair(
+        self, pair: Pair, dw: list[Detection], ds: list[Detection], t_s: float, frame: int
+    ):
         K, dist = self.calibration.K, self.calibration.dist
-        first = self._solve(dw, pair.marker_size_m, frame, None)
-        second = self._solve(ds, pair.marker_size_m, frame, first)
+        corners_m, size, n = self._target_m[pair.id], pair.marker_size_m, pair.board_size
+
+        def solve(target_id: int, dets: list[Detection], partner: MarkerPose | None):
+            return self._solve_target(target_id, dets, corners_m, size, frame, partner, n)
+
+        first = solve(pair.jacket_marker, dw, None)
+        second = solve(pair.topside_marker, ds, first)
         if first.reason != "clear" and second.reason == "clear":
-            first = self._solve(dw, pair.marker_size_m, frame, second)
+            first = solve(pair.jacket_marker, dw, second)
         if self.method == "joint":
             prior = self._prior_normal(pair.jacket_marker, frame)
             sol = solve_pair_joint(first, second, K, dist, prior_normal=prior)
@@ -177,6 +214,8 @@ class CameraMeasurer:
         else:
             sol = solve_pair_separate(first, second, K, dist)
             joint = "-"
+        refined = sum(d.refined for d in dw + ds)
+        seen = f"M:{len(dw)}/{n}+{len(ds)}/{n}"
         local = marker_to_local(sol.w_t_s, pair.h_m)
         cov_local = MARKER_TO_LOCAL @ sol.cov_w @ MARKER_TO_LOCAL.T
         yaw = self.camera.yaw_deg
@@ -196,10 +235,12 @@ class CameraMeasurer:
             reproj_px=sol.reproj_px,
             solution=(
                 f"J:{joint} W:{first.reason}/{first.chosen} S:{second.reason}/{second.chosen}"
-                f" E:{int(dw.refined) + int(ds.refined)}/2"
+                f" E:{refined}/{len(dw) + len(ds)} {seen}"
             ),
             roll_deg=sol.roll_deg,
             method=self.method,
+            jacket_markers_seen=len(dw),
+            topside_markers_seen=len(ds),
         )
 
     def _measure_single(self, single, det: Detection, t_s: float, frame: int):

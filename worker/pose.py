@@ -1,15 +1,18 @@
-"""Marker poses, the planar ambiguity, and the joint solve of a marker pair.
+"""Target poses, the planar ambiguity, and the joint solve of a marker pair.
 
-A square marker seen nearly face-on has two poses that fit its four corners almost equally well
-(IPPE returns both, mirrored about the line of sight). We keep both and choose by an explicit
-rule (`choose`). The pair offset then comes either from two independent marker poses (the
-thesis method) or from one joint solve of both markers' eight corners sharing one orientation,
-which takes the orientation from points metres apart instead of one marker's width.
+A target is one marker or a board of markers (worker.targets); its pose comes from the corners of
+whichever of its markers are seen, so a marker hidden behind a rigger or a sling costs points,
+not the measurement. A planar target seen nearly face-on has two poses that fit its corners
+almost equally well (IPPE returns both, mirrored about the line of sight). We keep both and
+choose by an explicit rule (`choose`). The pair offset then comes either from two independent
+target poses (the thesis method) or from one joint solve of both targets' corners sharing one
+orientation, which takes the orientation from points metres apart instead of one marker's width.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import cv2
@@ -49,9 +52,9 @@ def corner_sigma_px(rms_px: float, n_residuals: int, n_params: int) -> float:
 
 @dataclass(frozen=True)
 class Candidate:
-    R: np.ndarray  # R_CM, 3x3
+    R: np.ndarray  # R_CM, 3x3 (M: the target's frame, the board centre for a board)
     t: np.ndarray  # t_CM, (3,) m
-    reproj_px: float  # RMS over the four corners
+    reproj_px: float  # RMS over the target's corners seen
 
     @property
     def normal(self) -> np.ndarray:
@@ -60,26 +63,43 @@ class Candidate:
 
 @dataclass(frozen=True)
 class MarkerPose:
-    marker_id: int
-    size_m: float
-    corners_px: np.ndarray  # (4, 2)
+    """The pose of a target: a single marker, or the markers of a board that were seen."""
+
+    marker_id: int  # the marker; for a board its first id, the key of the target's prior
+    size_m: float  # side of one marker
+    corners_px: np.ndarray  # (4n, 2): the n markers seen, each TL, TR, BR, BL
     best: Candidate  # the lower reprojection error
     other: Candidate
     chosen: int  # 0 = best, 1 = other
     reason: str  # "clear", "prior", "unresolved"
+    # (4n, 3): the same corners in the target frame; None for one marker centred on its frame.
+    object_m: np.ndarray | None = None
+    markers_total: int = 1  # markers on the target (rows x cols)
 
     @property
     def pose(self) -> Candidate:
         return self.best if self.chosen == 0 else self.other
 
     @property
+    def obj_m(self) -> np.ndarray:
+        """The corners seen in the target frame, (4n, 3)."""
+        return marker_object_points(self.size_m) if self.object_m is None else self.object_m
+
+    @property
+    def markers_seen(self) -> int:
+        return len(self.corners_px) // 4
+
+    @property
     def area_px2(self) -> float:
-        return float(cv2.contourArea(self.corners_px.astype(np.float32)))
+        """Mean area of the markers seen, px^2 (what one marker looks like, as for one marker)."""
+        quads = self.corners_px.astype(np.float32).reshape(-1, 4, 2)
+        return float(np.mean([cv2.contourArea(q) for q in quads]))
 
     @property
     def side_px(self) -> float:
-        c = self.corners_px
-        return float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+        """Mean side of the markers seen, px."""
+        c = self.corners_px.reshape(-1, 4, 2)
+        return float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=1), axis=2)))
 
 
 def ippe_candidates(
@@ -97,6 +117,45 @@ def ippe_candidates(
     if len(cands) == 1:
         cands.append(cands[0])
     return cands[0], cands[1]
+
+
+def planar_candidates(
+    object_m: np.ndarray, corners_px: np.ndarray, K: np.ndarray, dist: np.ndarray
+) -> tuple[Candidate, Candidate]:
+    """Both planar solutions for the corners of several markers of one flat target (z = 0),
+    best reprojection error first.
+
+    IPPE over all the points keeps both solutions of the planar ambiguity, so `choose` applies
+    as to one marker. IPPE starts from a homography (an algebraic fit), so each solution is
+    then refined by Levenberg-Marquardt on the reprojection error. With many points the mirrored
+    solution is often no minimum at all and its refinement slides onto the best one (measured:
+    98 % of 2x2 boards at 10 degrees, 8 m); then the unrefined mirror is kept as the other
+    candidate, so that its larger error still tells `choose` the image is clear.
+    """
+    obj = np.asarray(object_m, dtype=np.float64).reshape(-1, 1, 3)
+    img = np.asarray(corners_px, dtype=np.float64).reshape(-1, 1, 2)
+    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
+
+    def candidate(rvec: np.ndarray, tvec: np.ndarray) -> Candidate:
+        proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+        rms_px = float(np.sqrt(np.mean(np.sum(np.square(proj - img), axis=2))))
+        return Candidate(cv2.Rodrigues(rvec)[0], tvec.reshape(3), rms_px)
+
+    raw = [candidate(rvecs[i], tvecs[i]) for i in range(n)]
+    refined = [
+        candidate(*cv2.solvePnPRefineLM(obj, img, K, dist, rvecs[i].copy(), tvecs[i].copy()))
+        for i in range(n)
+    ]
+    best = min(refined, key=lambda c: c.reproj_px)
+    rivals = [c for c in refined if angle_between_deg(c.normal, best.normal) > RIVAL_ANGLE_DEG]
+    if not rivals:
+        rivals = [c for c in raw if angle_between_deg(c.normal, best.normal) > RIVAL_ANGLE_DEG]
+    return best, min(rivals, key=lambda c: c.reproj_px) if rivals else best
+
+
+def _shifted(cand: Candidate, centre_m: np.ndarray) -> Candidate:
+    """A marker's pose moved to its target's frame, the marker centred at centre_m in it."""
+    return replace(cand, t=cand.t - cand.R @ centre_m)
 
 
 def choose(best: Candidate, other: Candidate, prior_normal: np.ndarray | None) -> tuple[int, str]:
@@ -137,13 +196,43 @@ def solve_marker(
     )
 
 
+def solve_target(
+    target_id: int,
+    corners_px: Sequence[np.ndarray],
+    object_m: Sequence[np.ndarray],
+    size_m: float,
+    K: np.ndarray,
+    dist: np.ndarray,
+    prior_normal: np.ndarray | None = None,
+    markers_total: int = 1,
+) -> MarkerPose:
+    """A target's pose from the markers of it that were seen: their corners (each (4, 2)) and
+    the same corners in the target frame (each (4, 3), worker.targets).
+
+    One marker: IPPE_SQUARE as for a lone marker (exactly that when it sits at the target's
+    centre), moved to the target frame. Several: `planar_candidates` over all their corners.
+    Either way both planar solutions are kept and `choose` decides.
+    """
+    img = np.concatenate([np.asarray(c, np.float64).reshape(4, 2) for c in corners_px])
+    obj = np.concatenate([np.asarray(o, np.float64).reshape(4, 3) for o in object_m])
+    if len(img) == 4:
+        best, other = ippe_candidates(img, size_m, K, dist)
+        centre = obj.mean(axis=0)
+        if np.any(centre != 0.0):
+            best, other = _shifted(best, centre), _shifted(other, centre)
+    else:
+        best, other = planar_candidates(obj, img, K, dist)
+    chosen, reason = choose(best, other, prior_normal)
+    return MarkerPose(target_id, size_m, img, best, other, chosen, reason, obj, markers_total)
+
+
 @dataclass(frozen=True)
 class PairSolution:
-    """The topside marker S relative to the jacket marker W, in W's frame."""
+    """The topside target S relative to the jacket target W, in W's frame."""
 
     w_t_s: np.ndarray  # (3,) m
     cov_w: np.ndarray  # 3x3 m^2, in W's frame
-    reproj_px: float  # RMS over all eight corners
+    reproj_px: float  # RMS over all the corners seen of both targets
     R_CW: np.ndarray
     t_CW: np.ndarray
     resolved: bool = False  # the joint solve ruled the mirrored orientation out
@@ -157,15 +246,19 @@ def _project(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K, dist):
 
 
 def _marker_cov(obj: np.ndarray, cand: Candidate, K, dist, sigma_px: float) -> np.ndarray:
-    """6x6 covariance of (rvec, tvec) of one marker from its four corners."""
+    """6x6 covariance of (rvec, tvec) of one target from its corners seen."""
     rvec = cv2.Rodrigues(cand.R)[0]
     _, J = _project(obj, rvec, cand.t, K, dist)
     return sigma_px**2 * np.linalg.pinv(J.T @ J)
 
 
 def _separate_rms_px(jacket: MarkerPose, topside: MarkerPose) -> float:
-    """RMS reprojection error over the eight corners of two separately posed markers."""
-    return float(np.sqrt(np.mean(np.square([jacket.pose.reproj_px, topside.pose.reproj_px]))))
+    """RMS reprojection error over all the corners of two separately posed targets."""
+    n_w, n_s = len(jacket.corners_px), len(topside.corners_px)
+    if n_w == n_s:  # one marker each: kept as it was, to the last bit
+        return float(np.sqrt(np.mean(np.square([jacket.pose.reproj_px, topside.pose.reproj_px]))))
+    sq = n_w * jacket.pose.reproj_px**2 + n_s * topside.pose.reproj_px**2
+    return float(np.sqrt(sq / (n_w + n_s)))
 
 
 def solve_pair_separate(
@@ -174,9 +267,9 @@ def solve_pair_separate(
     """The thesis method: two independent marker poses, W_t_S = R_CW^T (t_CS - t_CW)."""
     w, s = jacket.pose, topside.pose
     w_t_s = relative_position(w.R, w.t, s.t)
-    obj_w, obj_s = marker_object_points(jacket.size_m), marker_object_points(topside.size_m)
+    obj_w, obj_s = jacket.obj_m, topside.obj_m
     rms_px = _separate_rms_px(jacket, topside)
-    sigma_px = corner_sigma_px(rms_px, 16, 12)
+    sigma_px = corner_sigma_px(rms_px, 2 * (len(obj_w) + len(obj_s)), 12)
     cov = np.zeros((12, 12))
     cov[:6, :6] = _marker_cov(obj_w, w, K, dist, sigma_px)
     cov[6:, 6:] = _marker_cov(obj_s, s, K, dist, sigma_px)
@@ -246,31 +339,35 @@ def solve_pair_joint(
     prior_normal: np.ndarray | None = None,
     iterations: int = 12,
 ) -> PairSolution:
-    """Both markers at once as parallel planes sharing one orientation (9 unknowns, 16 residuals).
+    """Both targets at once as parallel planes sharing one orientation (9 unknowns, two residuals
+    per corner seen: 16 for two single markers, up to 64 for two 2x2 boards).
 
-    Unknowns: R_CW (rvec), t_CW and d = W_t_S; the topside corners are R (T X + d) + t, T the
-    topside marker's turn in its plane in whole quarter turns (a marker mounted rotated), taken
-    from the two separate poses. Sharing the orientation is the point: the jacket marker's roll,
-    multiplied by the lever arm h, is pinned by corners metres apart. Started from every IPPE
-    candidate of both markers (Levenberg-Marquardt on cv2.projectPoints' Jacobian), which also
-    tells the mirrored orientations apart far better than one marker's four corners. `resolved`
-    says whether the best orientation beat every mirrored rival clearly; when it did not, the
-    rival nearest to prior_normal is taken. Markers that are not parallel (the fit is far worse
-    than two separate poses: a bent plate, a marker mounted askew) fall back to the separate
-    solution.
+    Unknowns: R_CW (rvec), t_CW and d = W_t_S; the topside corners are R (T X + d) + t, X in the
+    topside target's frame, T the topside target's turn in its plane in whole quarter turns (a
+    marker or board mounted rotated), taken from the two separate poses. Sharing the
+    orientation is the point: the jacket target's roll, multiplied by the lever arm h, is pinned
+    by corners metres apart. Started from every IPPE candidate of both targets (Levenberg-
+    Marquardt on cv2.projectPoints' Jacobian), which also tells the mirrored orientations apart
+    far better than one marker's four corners. Whatever markers of a board are seen, their
+    corners all enter: a hidden marker costs residuals (a larger covariance), not the pair.
+    `resolved` says whether the best orientation beat every mirrored rival clearly; when it did
+    not, the rival nearest to prior_normal is taken. Targets that are not parallel (the fit is
+    far worse than two separate poses: a bent plate, a marker mounted askew) fall back to the
+    separate solution.
     """
     roll_deg = _in_plane_deg(jacket.pose.R, topside.pose.R)
     turn = yaw_matrix(90.0 * round(roll_deg / 90.0))  # about the marker's own normal (z)
-    obj_w = marker_object_points(jacket.size_m)
-    obj_s = marker_object_points(topside.size_m) @ turn.T
+    obj_w = jacket.obj_m
+    obj_s = topside.obj_m @ turn.T
     img = np.concatenate([jacket.corners_px, topside.corners_px]).reshape(-1)
+    n_res, first_s = len(img), 2 * len(obj_w)  # residuals; the first of the topside's
 
     def residual_and_jacobian(x: np.ndarray):
         rvec, tvec, d = x[:3], x[3:6], x[6:9]
         proj, J6 = _project(np.concatenate([obj_w, obj_s + d]), rvec, tvec, K, dist)
         R = cv2.Rodrigues(rvec)[0]
-        Jd = np.zeros((16, 3))
-        Jd[8:] = J6[8:, 3:6] @ R
+        Jd = np.zeros((n_res, 3))
+        Jd[first_s:] = J6[first_s:, 3:6] @ R
         return proj - img, np.hstack([J6, Jd])
 
     starts = _joint_starts(jacket, topside, turn)
@@ -285,7 +382,7 @@ def solve_pair_joint(
         for (c, _, _), n in zip(solutions[1:], normals[1:], strict=True)
         if angle_between_deg(n, normals[0]) > RIVAL_ANGLE_DEG
     ]
-    floor = 16 * CORNER_SIGMA_FLOOR_PX**2
+    floor = n_res * CORNER_SIGMA_FLOOR_PX**2
     ratio = (min(rivals) / max(best_cost, floor)) if rivals else math.inf
     resolved = ratio >= JOINT_COST_RATIO_CLEAR
     pick = 0
@@ -294,14 +391,14 @@ def solve_pair_joint(
         close = [i for i, s in enumerate(solutions) if s[0] <= limit]
         pick = max(close, key=lambda i: float(normals[i] @ prior_normal))
     cost, x, J = solutions[pick]
-    rms_px = float(np.sqrt(cost / 16))
+    rms_px = float(np.sqrt(cost / n_res))
     R_CW = cv2.Rodrigues(x[:3])[0]
-    # The separate poses, each marker's candidate taken nearest to the joint orientation; their
+    # The separate poses, each target's candidate taken nearest to the joint orientation; their
     # full solution (a numeric Jacobian for its covariance) only when they are used.
     w, s = _nearest(jacket, R_CW[:, 2]), _nearest(topside, R_CW[:, 2])
     if rms_px > NOT_PARALLEL_FACTOR * _separate_rms_px(w, s) + NOT_PARALLEL_MARGIN_PX:
         return replace(solve_pair_separate(w, s, K, dist), roll_deg=roll_deg, resolved=resolved)
-    cov = corner_sigma_px(rms_px, 16, 9) ** 2 * np.linalg.pinv(J.T @ J)
+    cov = corner_sigma_px(rms_px, n_res, 9) ** 2 * np.linalg.pinv(J.T @ J)
     return PairSolution(
         x[6:9].copy(),
         cov[6:9, 6:9],
