@@ -356,9 +356,10 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
 
     head = r.fields("site", 0, data.get("site", {}), {"name": str, "dictionary": str}) or {}
     dictionary = head.get("dictionary", "DICT_ARUCO_MIP_36h12")
-    n_ids = 0
+    n_ids, modules = 0, 8
     try:
         n_ids = dictionary_size(dictionary)
+        modules = cv2.aruco.getPredefinedDictionary(dictionary_id(dictionary)).markerSize + 2
     except ValueError as exc:
         r.problem("site", 0, "dictionary", "site.dictionary", str(exc))
 
@@ -419,9 +420,16 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
             )
         for key in ("board_rows", "board_cols"):
             r.positive("pair", i, e, key, label)
-        if e.get("board_gap_m", 0.0) < 0:
-            r.problem("pair", i, "board_gap_m", f"{label}.board_gap_m", "must be 0 or more")
         n_board = max(e.get("board_rows", 1), 1) * max(e.get("board_cols", 1), 1)
+        gap = e.get("board_gap_m", 0.0)
+        if n_board > 1 and "marker_size_m" in e:
+            least = 2 * e["marker_size_m"] / modules  # both markers' white quiet zones
+            if gap < least - 1e-9:
+                r.problem(
+                    "pair", i, "board_gap_m", f"{label}.board_gap_m",
+                    f"{gap} m is under two modules ({least:.3f} m): the markers' quiet zones "
+                    "would overlap and they would not be detected",
+                )  # fmt: skip
         for key in ("jacket_marker", "topside_marker"):
             if key in e:
                 for k in range(n_board):

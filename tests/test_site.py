@@ -190,3 +190,29 @@ def test_a_malformed_calibration_file_is_a_site_problem(tmp_path):
     (tmp_path / "calib" / "cam2.json").write_text('{"K": "no"}')
     out = problems(path)
     assert len(out) == 1 and "camera[1].calibration" in out[0] and "cam2.json" in out[0]
+
+
+BOARD = """
+[[pair]]
+id = "B1"
+cone = "B"
+jacket_marker = 40
+topside_marker = 44
+marker_size_m = 0.4
+h_m = 2.5
+board_rows = 2
+board_cols = 2
+board_gap_m = 0.1
+"""
+
+
+def test_a_board_pair_claims_all_its_ids_and_needs_room_between_markers(tmp_path):
+    site = parse_site(write_site(tmp_path, example_text() + BOARD))
+    assert site.pair("B1").jacket_ids == (40, 41, 42, 43)
+    assert site.pair("B1").topside_ids == (44, 45, 46, 47)
+    overlapping = example_text() + BOARD.replace("topside_marker = 44", "topside_marker = 43")
+    out = problems(write_site(tmp_path, overlapping))
+    assert any("pair[2].topside_marker: marker id 43 used twice" in p for p in out), out
+    tight = example_text() + BOARD.replace("board_gap_m = 0.1", "board_gap_m = 0.05")
+    (p,) = problems(write_site(tmp_path, tight))
+    assert "pair[2].board_gap_m: 0.05 m is under two modules (0.100 m)" in p
