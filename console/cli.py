@@ -322,7 +322,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 SITE_ENV = "TOPSIDE_SITE"
 
 
-def _load_site(args: argparse.Namespace):
+def _load_site(args: argparse.Namespace, check_files: bool = True):
     """The site file of --site, else $TOPSIDE_SITE; problems as one block, then what to do."""
     import os
 
@@ -332,7 +332,7 @@ def _load_site(args: argparse.Namespace):
     if not path:
         raise UserError(f"name the site file with --site FILE or ${SITE_ENV}")
     try:
-        return parse_site(path)
+        return parse_site(path, check_files=check_files)
     except SiteError as exc:
         raise UserError(
             f"{exc}\nfix the site file and start again (`topside site check`)"
@@ -342,7 +342,7 @@ def _load_site(args: argparse.Namespace):
 def cmd_hub(args: argparse.Namespace) -> int:
     from console.hub import run_hub
 
-    site = _load_site(args)
+    site = _load_site(args, check_files=False)  # the calibrations are the workers' business
     return run_hub(
         site,
         args.db,

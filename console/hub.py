@@ -124,7 +124,9 @@ class Hub:
         poller = zmq.Poller()
         poller.register(self.sub, zmq.POLLIN)
         poller.register(self.pub, zmq.POLLIN)
-        notify.notify("READY=1", f"STATUS=recording session {self.session_id}")
+        notifier = notify.Notifier()
+        notifier.ready(f"recording session {self.session_id}")
+        every_s = notify.watchdog_interval_s()
         end = None if seconds is None else time.monotonic() + seconds
         last_watchdog = 0.0
         try:
@@ -135,11 +137,13 @@ class Hub:
                 if self.pub in events:
                     self._subscriptions()
                 self.tick(time.time())
-                if time.monotonic() - last_watchdog > 1.0:
+                if time.monotonic() - last_watchdog > every_s:
                     last_watchdog = time.monotonic()
-                    notify.notify("WATCHDOG=1", f"STATUS={self.status_line()}")
+                    notifier.watchdog(self.status_line())
         finally:
+            notifier.stopping()
             self.close()
+            notifier.close()
 
     def _drain_sub(self, limit: int = 5000) -> None:
         for _ in range(limit):

@@ -1,0 +1,214 @@
+"""The hub on real ZeroMQ sockets on 127.0.0.1 and a real SQLite file: messages in, cones
+tracked and recorded, garbage counted and survived, the last values for a late console, the
+session resumed after a restart. (Workers feeding a hub end to end: tests/test_live.py.)"""
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import sqlite_utils
+import zmq
+
+from console.hub import Hub
+from db.site import parse_site
+from worker import protocol
+
+TOPSIDE = [sys.executable, "-m", "console.cli"]
+
+SITE = """
+[site]
+name = "hub test"
+
+[[cone]]
+name = "A"
+x_m = 15.0
+y_m = -12.0
+z_m = 0.0
+d_max_m = 1.2
+d_min_m = 0.4
+s_m = 1.0
+
+[[cone]]
+name = "D"
+x_m = -15.0
+y_m = 12.0
+z_m = 0.0
+d_max_m = 1.2
+d_min_m = 0.4
+s_m = 1.0
+
+[[pair]]
+id = "a1"
+cone = "A"
+jacket_marker = 10
+topside_marker = 11
+marker_size_m = 1.0
+h_m = 2.5
+
+[[pair]]
+id = "a2"
+cone = "A"
+jacket_marker = 12
+topside_marker = 13
+marker_size_m = 1.0
+h_m = 2.5
+
+[[camera]]
+id = "cam1"
+source = "file:cam1.avi"
+calibration = "cam1.json"
+pairs = ["a1"]
+yaw_deg = -45.0
+axes = ["x", "y", "z"]
+endpoint = "tcp://127.0.0.1:{p1}"
+
+[[camera]]
+id = "cam2"
+source = "file:cam2.avi"
+calibration = "cam2.json"
+pairs = ["a2"]
+yaw_deg = 45.0
+axes = ["x", "y", "z"]
+endpoint = "tcp://127.0.0.1:{p2}"
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def setup(tmp_path):
+    ports = {"p1": free_port(), "p2": free_port(), "hub": free_port()}
+    path = tmp_path / "site.toml"
+    path.write_text(SITE.format(**ports))
+    site = parse_site(path, check_files=False)
+    ctx = zmq.Context.instance()
+    pubs = {}
+    for cam, key in (("cam1", "p1"), ("cam2", "p2")):
+        s = ctx.socket(zmq.PUB)
+        s.setsockopt(zmq.LINGER, 0)
+        s.bind(f"tcp://127.0.0.1:{ports[key]}")
+        pubs[cam] = s
+    yield site, tmp_path / "store.sqlite", pubs, f"tcp://127.0.0.1:{ports['hub']}"
+    for s in pubs.values():
+        s.close(0)
+
+
+def start(site, store, publish, *extra: str) -> subprocess.Popen:
+    """`topside hub` as its own process, as systemd runs it."""
+    args = ["hub", "--site", str(site.path), "--db", str(store), "--publish", publish, *extra]
+    hub = subprocess.Popen([*TOPSIDE, *args], stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)  # started, subscriptions reached the publishers
+    assert hub.poll() is None, hub.stderr.read()
+    return hub
+
+
+def stop(hub: subprocess.Popen) -> None:
+    hub.send_signal(signal.SIGTERM)
+    assert hub.wait(10) == 0, hub.stderr.read()
+
+
+def subscriber(publish: str, prefix: bytes) -> zmq.Socket:
+    s = zmq.Context.instance().socket(zmq.SUB)
+    s.setsockopt(zmq.LINGER, 0)
+    s.setsockopt(zmq.RCVTIMEO, 3000)
+    s.connect(publish)
+    s.setsockopt(zmq.SUBSCRIBE, prefix)
+    return s
+
+
+def meas(cam: str, seq: int, t_s: float, offset) -> list[bytes]:
+    yaw = -45.0 if cam == "cam1" else 45.0
+    a = np.radians(yaw)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    cov = R @ np.diag([1e-6, 1e-4, 1e-6]) @ R.T
+    pair = {
+        "pair": "a1" if cam == "cam1" else "a2",
+        "cone": "A",
+        "offset_m": list(offset),
+        "cov_m2": cov.reshape(9),
+        "local_m": [0.0, 0.0, 0.0],
+        "jacket_px": 90.0,
+        "topside_px": 91.0,
+        "reproj_px": 0.1,
+        "solution": "J:clear",
+        "method": "joint",
+    }
+    body = {"camera": cam, "seq": seq, "frame": seq, "t_s": t_s, "pairs": [pair]}
+    return protocol.encode("meas", cam, body)
+
+
+def rows(store, table: str) -> list[dict]:
+    return list(sqlite_utils.Database(store)[table].rows)
+
+
+def test_measurements_are_tracked_recorded_and_garbage_survived(setup):
+    site, store, pubs, publish = setup
+    hub = start(site, store, publish)
+    t0 = time.time()
+    for k in range(30):
+        t = t0 + k / 30
+        for cam in ("cam1", "cam2"):
+            pubs[cam].send_multipart(meas(cam, k, t, (0.1, -0.2, 1.5)))
+        pubs["cam1"].send_multipart([b"meas.cam1", b"\xc1 not msgpack"])
+        time.sleep(1 / 60)
+    pubs["cam2"].send_multipart([b"meas.cam2", msgpack.packb({"v": 7})])
+    time.sleep(1.2)
+    session = subscriber(publish, b"session.")
+    body = protocol.decode(session.recv_multipart()).body
+    session.close(0)
+    assert body["decode_errors"] == 31 and "schema version 7" in body["last_error"]
+    stop(hub)
+    pairs = rows(store, "pair_measurements")
+    assert len(pairs) == 60
+    assert {p["camera"] for p in pairs} == {"cam1", "cam2"}
+    cones = rows(store, "cone_offsets")
+    assert len(cones) >= 30 and {c["cone"] for c in cones} == {"A"}
+    assert all(c["quality"] in ("fused", "single") for c in cones)
+    assert sum(c["quality"] == "fused" for c in cones) >= 25
+    last = cones[-1]
+    assert (last["dx_m"], last["dy_m"], last["dz_m"]) == pytest.approx((0.1, -0.2, 1.5), abs=1e-3)
+    events = rows(store, "events")
+    bad = [e for e in events if e["kind"] == "bad-message"]
+    assert bad and ("not msgpack" in bad[0]["text"])
+    assert any(e["text"] == "hub stopped" for e in events)
+    assert sqlite_utils.Database(store).execute("pragma integrity_check").fetchone()[0] == "ok"
+
+
+def test_a_late_console_gets_the_current_state_at_once_and_the_session_resumes(setup):
+    site, store, pubs, publish = setup
+    hub = start(site, store, publish)
+    t0 = time.time()
+    for k in range(10):
+        for cam in ("cam1", "cam2"):
+            pubs[cam].send_multipart(meas(cam, k, t0 + k / 30, (0.3, 0.0, 2.0)))
+        time.sleep(1 / 30)
+    time.sleep(0.3)
+    console = subscriber(publish, b"cone.")
+    msg = protocol.decode(console.recv_multipart())  # nothing new was sent: the cached value
+    assert (msg.kind, msg.name) == ("cone", "A")
+    assert msg.body["offset_m"] == pytest.approx([0.3, 0.0, 2.0], abs=1e-3)
+    assert msg.body["quality"] == "fused" and msg.body["clearance_m"] == pytest.approx(
+        1.0, abs=1e-3
+    )
+    console.close(0)
+    stop(hub)
+    (first,) = rows(store, "sessions")
+
+    again = start(site, store, publish)
+    stop(again)
+    assert [s["id"] for s in rows(store, "sessions")] == [first["id"]]  # resumed
+    texts = [e["text"] for e in rows(store, "events")]
+    assert texts.count("hub started a new session") == 1
+    assert texts.count("hub resumed the session") == 1
+    fresh = Hub(site, store, publish=publish, new_session=True)
+    assert fresh.session_id != first["id"] and not fresh.resumed
+    fresh.close()
