@@ -209,7 +209,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     if args.name == "list":
         rows = {name: spec.description for name, spec in SCENARIOS.items()}
-        _emit(args, rows, "\n".join(f"{n:<8} {d}" for n, d in rows.items()))
+        _emit(args, rows, "\n".join(f"{n:<22} {d}" for n, d in rows.items()))
         return 0
     if args.name not in SCENARIOS:
         raise UserError(f"unknown scenario '{args.name}': see `topside sim list`")

@@ -269,6 +269,12 @@ class ConeTracker:
         self.gate_chi2 = gate_chi2
         self.stale_s = stale_s
         self.yaw_deg = {c.id: c.yaw_deg for c in site.cameras}
+        self.lever_m = {
+            p.id: np.array([p.lever_x_m, p.lever_y_m, 0.0])
+            for p in site.pairs
+            if p.lever_x_m or p.lever_y_m
+        }
+        self.heading_deg = 0.0  # the last epoch's, for the lever-arm correction
 
         def make_filter():
             if filter == "kalman":
@@ -300,8 +306,12 @@ class ConeTracker:
 
     def _update(self, track: _ConeTrack, ms: list[Measurement], t_s: float, frame: int):
         xs, Cs = [], []
+        turn = yaw_matrix(self.heading_deg) - np.diag([1.0, 1.0, 1.0])  # R(psi) - I
         for m in ms:
             x = np.asarray(m.offset_m, dtype=np.float64)
+            lever = self.lever_m.get(getattr(m, "pair", None))
+            if lever is not None:  # the target swings round the topside more than its cone
+                x = x - turn @ lever
             xs.append(x + track.velocity_m_s * (t_s - m.t_s))  # to the epoch's capture time
             if self.fusion == "axes":
                 Cs.append(axes_covariance(self.yaw_deg.get(m.camera, 0.0)))
@@ -377,6 +387,7 @@ class ConeTracker:
         offsets = np.array([known[n][0] for n in names])
         sig = np.array([np.sqrt(np.diag(known[n][1])) for n in names])
         motion = planar_motion(nominal, offsets[:, :2])
+        self.heading_deg = motion.yaw_deg
         tilt = tilt_deg(nominal, offsets[:, 2]) if len(names) >= 3 else None
         out = [_with(s, motion.yaw_deg, tilt) for s in measured]
         targets = [n for n in self.tracks if n not in known]

@@ -175,6 +175,8 @@ def evaluate(offsets_path: Path, truth_path: Path) -> Evaluation:
     rows = _read_csv(offsets_path, OFFSET_COLUMNS[:18], "offsets")
     truth: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
     for i, r in enumerate(truth_rows, start=2):
+        if r.get("monitored", "1") == "0":
+            continue  # a cone no camera watches: scored as derived by evaluate_cones
         v = [_float(r, k, truth_path, i) for k in ("dx_m", "dy_m", "dz_m")]
         truth[r["cone"]][int(_float(r, "frame", truth_path, i))] = np.array(v)
     if not truth:

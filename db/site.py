@@ -46,6 +46,11 @@ class Pair:
     board_rows: int = 1
     board_cols: int = 1
     board_gap_m: float = 0.0
+    # Where the topside target's centre is from its cone's axis, horizontally, in the topside
+    # frame (m). When the topside yaws by psi the target moves (R(psi) - I) lever further than
+    # the cone; the tracker takes it off. 0, 0: the target is on the cone's axis.
+    lever_x_m: float = 0.0
+    lever_y_m: float = 0.0
 
     @property
     def board_size(self) -> int:
@@ -212,6 +217,8 @@ _PAIR_FIELDS = {
     "board_rows": int,
     "board_cols": int,
     "board_gap_m": float,
+    "lever_x_m": float,
+    "lever_y_m": float,
 }
 _SINGLE_FIELDS = {"id": str, "marker": int, "marker_size_m": float}
 _CAMERA_FIELDS = {
@@ -246,6 +253,8 @@ _OPTIONAL = {
     "board_cols",
     "board_gap_m",
     "endpoint",
+    "lever_x_m",
+    "lever_y_m",
 }
 
 
@@ -590,6 +599,9 @@ def site_to_toml(site: Site) -> str:
         if p.board_size == 1:
             for key in ("board_rows", "board_cols", "board_gap_m"):
                 values.pop(key)
+        if p.lever_x_m == 0.0 and p.lever_y_m == 0.0:
+            values.pop("lever_x_m")
+            values.pop("lever_y_m")
         w.table("[[pair]]", values)
     for s in site.singles:
         w.table("[[single]]", asdict(s))

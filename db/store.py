@@ -194,6 +194,13 @@ def m003_sessions(db: sqlite_utils.Database) -> None:
         db[table].create_index(["session_id", "t_s"])
 
 
+@migrations()
+def m004_levers(db: sqlite_utils.Database) -> None:
+    """A topside target may sit off its cone's axis (the yaw correction's lever arm)."""
+    db["marker_pairs"].add_column("lever_x_m", float, not_null_default=0.0)
+    db["marker_pairs"].add_column("lever_y_m", float, not_null_default=0.0)
+
+
 def db_path(explicit: str | os.PathLike | None = None) -> Path:
     """The store named by --db, else $TOPSIDE_DB, else ./topside.sqlite."""
     return Path(explicit or os.environ.get(DB_ENV) or DEFAULT_DB)

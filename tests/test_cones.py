@@ -263,3 +263,47 @@ def test_vertical_travel_and_clearance(dz_m, clearance_m, entered):
     assert s.clearance_m == pytest.approx(clearance_m, abs=0.01)  # H - h - s, s = 1 m
     assert s.entered is entered
     assert s.row()["entered"] == int(entered)
+
+
+@dataclass(frozen=True)
+class PairMeas(Meas):
+    pair: str = ""
+
+
+def test_a_target_off_the_cone_axis_is_corrected_for_the_heading():
+    """A topside target 1.65 m in front of its cone swings 1.65 m x yaw further than the cone
+    when the topside turns: 8.6 mm at 0.3 degrees, taken off with the tracked heading."""
+    from dataclasses import replace
+
+    cams = (("a1", "A", -45.0), ("a2", "A", 45.0), ("d1", "D", -45.0), ("d2", "D", 45.0))
+    levered = site(cams)
+    lever = {"pa1": (1.2, 1.2), "pa2": (-1.2, 1.2), "pd1": (1.2, -1.2), "pd2": (-1.2, -1.2)}
+    levered = replace(
+        levered,
+        pairs=tuple(replace(p, lever_x_m=lever[p.id][0], lever_y_m=lever[p.id][1])
+                    for p in levered.pairs),
+    )  # fmt: skip
+    yaw = 0.3
+    truth = rigid(yaw, (0.0, 0.0), 1.0)
+    a = math.radians(yaw)
+    R = np.array([[math.cos(a) - 1, -math.sin(a), 0], [math.sin(a), math.cos(a) - 1, 0], [0, 0, 0]])
+    rng = np.random.default_rng(12)
+    errors = {}
+    for name, s in (("plain", site(cams)), ("levered", levered)):
+        tracker = ConeTracker(s)
+        late = {"A": [], "D": []}
+        for f in range(120):
+            group = []
+            for cam, cone, y in cams:
+                m = measure(rng, np.zeros(3), cam, y, cone, f / FPS, f)
+                seen = truth[cone] + R @ np.array([*lever[f"p{cam}"], 0.0])  # the target's move
+                group.append(PairMeas(m.t_s, f, cam, cone, seen + m.offset_m, m.cov_m2, f"p{cam}"))
+            states = {st.cone: st for st in tracker.step(group)}
+            for c in late:
+                if f >= 60:
+                    late[c].append(states[c].offset_m - truth[c])
+        errors[name] = max(np.abs(np.mean(late[c], axis=0)).max() for c in "AD")  # the bias
+        if name == "levered":
+            assert states["A"].heading_deg == pytest.approx(yaw, abs=0.01)
+    assert errors["plain"] > 0.005  # the swing of the targets, uncorrected
+    assert errors["levered"] < 0.0015, errors

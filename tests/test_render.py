@@ -12,16 +12,24 @@ import pytest
 
 from db.site import parse_site
 from worker.geometry import local_to_vessel, marker_to_local, relative_position
-from worker.sim.bundle import TRUTH_HEADER, build_renderer, frame_count, render_bundle
+from worker.sim.bundle import (
+    TRUTH_HEADER,
+    VISIBILITY_HEADER,
+    build_renderer,
+    frame_count,
+    render_bundle,
+    target_corners_at,
+    target_pose_at,
+)
 from worker.sim.render import false_candidate_bits
 from worker.sim.scenarios import (
     CAMERA_MODELS,
     DICTIONARY,
     PROCEDURE_WAYPOINTS_M,
     SCENARIOS,
+    CameraMotion,
     marker_centre_m,
     offset_m,
-    plate_corners_m,
     scaled_hd,
 )
 
@@ -92,65 +100,82 @@ def test_no_false_candidate_in_the_background_decodes():
         assert not ok
 
 
-@pytest.mark.parametrize("model_name", ["hd", "thesis"])
-@pytest.mark.parametrize("name", sorted(SCENARIOS))
+THESIS_FITS = {n for n, s in SCENARIOS.items() if s.layout.envelope == "p5-7"}
+
+
+@pytest.mark.parametrize(
+    "name, model_name",
+    [(n, "hd") for n in sorted(SCENARIOS)] + [(n, "thesis") for n in sorted(THESIS_FITS)],
+)
 def test_every_pair_stays_in_view_of_its_camera(name, model_name):
+    """The fitted HD lenses keep both targets of every pair in view over the whole scene, drone
+    drift and shake included; the thesis camera's fixed K fits the layout of procedures 5-7."""
     spec = SCENARIOS[name]
     model = CAMERA_MODELS[model_name]
     layout = spec.layout
-    trajectory = spec.trajectory()
+    motion = spec.motion()
     times_s = np.concatenate(
-        [np.arange(0.0, trajectory.duration_s, 0.25), trajectory.waypoint_times_s()]
+        [np.arange(0.0, motion.duration_s, 0.25), motion.trajectory.waypoint_times_s()]
     )
-    offsets_m = trajectory.truth_array(times_s)
     margin_px = 8.0
     for cam in layout.cameras:
+        assert cam.keeps_view
         K, dist = model.intrinsics(cam)
         pair = layout.pair(cam.pair)
-        cone = layout.cone(pair.cone)
-        R_CV = cam.camera_axes.T
-        rvec, _ = cv2.Rodrigues(R_CV)
-        tvec = -R_CV @ cam.position_m
-        for which in ("jacket", "topside"):
-            centres = [
-                marker_centre_m(cone, pair, which) + offset_m(d, cam.mount, which)
-                for d in offsets_m
-            ]
-            corners = np.concatenate([plate_corners_m(c, pair) for c in centres])
-            px, _ = cv2.projectPoints(corners, rvec, tvec, K, dist)
-            px = px.reshape(-1, 2)
-            assert px.min() >= margin_px, (cam.id, which, px.min(axis=0))
-            assert np.all(
-                px.max(axis=0) <= (model.width_px - 1 - margin_px, model.height_px - 1 - margin_px)
-            ), (
-                cam.id,
-                which,
-                px.max(axis=0),
-            )
+        shake = CameraMotion(seed=5) if cam.mount == "drone" else None
+        px_all = []
+        for t_s in times_s:
+            position, R_VC = cam.position_m, cam.camera_axes
+            if shake is not None:
+                d, R = shake.at(float(t_s))
+                position, R_VC = position + d, R @ R_VC
+            rvec, _ = cv2.Rodrigues(R_VC.T)
+            tvec = -R_VC.T @ position
+            for which in ("jacket", "topside"):
+                corners, _ = target_corners_at(layout, pair, which, cam.mount, motion, float(t_s))
+                px, _ = cv2.projectPoints(corners, rvec, tvec, K, dist)
+                px_all.append(px.reshape(-1, 2))
+        px = np.concatenate(px_all)
+        assert px.min() >= margin_px, (cam.id, px.min(axis=0))
+        limit = (model.width_px - 1 - margin_px, model.height_px - 1 - margin_px)
+        assert np.all(px.max(axis=0) <= limit), (cam.id, px.max(axis=0))
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_truth_is_what_a_perfect_pair_measures(name):
-    """W_t_S from the true poses, through eqs 3.22 and 5.8, gives truth.csv's offset."""
+    """W_t_S from the true poses, through eqs 3.22 and 5.8, gives the topside marker's offset;
+    without yaw that is every cone's truth.csv offset."""
     spec = SCENARIOS[name]
-    trajectory = spec.trajectory()
-    for cam in spec.layout.cameras:
-        pair = spec.layout.pair(cam.pair)
-        cone = spec.layout.cone(pair.cone)
+    motion = spec.motion()
+    layout = spec.layout
+    for cam in layout.cameras:
+        pair = layout.pair(cam.pair)
+        cone = layout.cone(pair.cone)
         R_CV = cam.camera_axes.T
         R_CW = R_CV @ pair.marker_axes
-        for t_s in np.linspace(0.0, trajectory.duration_s, 7):
-            d = trajectory.truth_array(np.array([t_s]))[0]
-            w = marker_centre_m(cone, pair, "jacket") + offset_m(d, cam.mount, "jacket")
-            s = marker_centre_m(cone, pair, "topside") + offset_m(d, cam.mount, "topside")
+        centre = marker_centre_m(cone, pair, "topside")
+        for t_s in np.linspace(0.0, motion.duration_s, 7):
+            w = target_pose_at(layout, pair, "jacket", cam.mount, motion)(float(t_s)).position_m
+            s = target_pose_at(layout, pair, "topside", cam.mount, motion)(float(t_s)).position_m
             w_t_s = relative_position(
                 R_CW, R_CV @ (w - cam.position_m), R_CV @ (s - cam.position_m)
             )
             measured = local_to_vessel(marker_to_local(w_t_s, pair.h_m), cam.yaw_deg)
-            np.testing.assert_allclose(measured, d, atol=1e-9)
+            marker = motion.point_offsets_m(np.array([t_s]), centre)[0, 0]
+            np.testing.assert_allclose(measured, marker, atol=1e-9)
+            cone_truth = motion.point_offsets_m(np.array([t_s]), [cone.x_m, cone.y_m, 0.0])[0, 0]
+            if spec.procedure != 8:
+                np.testing.assert_allclose(cone_truth, marker, atol=1e-9)
+                if spec.procedure not in (3, 4):
+                    d = spec.trajectory().truth(float(t_s))
+                    np.testing.assert_allclose(
+                        offset_m(d, cam.mount, "topside") - offset_m(d, cam.mount, "jacket"),
+                        marker,
+                        atol=1e-9,
+                    )
 
 
-@pytest.mark.parametrize("procedure", [5, 6, 7])
+@pytest.mark.parametrize("procedure", [1, 2, 5, 6, 7])
 def test_truth_visits_the_waypoints_of_table_5_2_in_order(procedure):
     spec = next(s for s in SCENARIOS.values() if s.procedure == procedure)
     trajectory = spec.trajectory()
@@ -224,8 +249,18 @@ def test_a_tiny_bundle_has_the_documented_files(tmp_path):
         assert len(frames) == 2 and frames[0].shape == (594, 936, 3)
     with (out / "truth.csv").open() as f:
         rows = list(csv.reader(f))
-    assert tuple(rows[0]) == TRUTH_HEADER == ("t_s", "frame", "cone", "dx_m", "dy_m", "dz_m")
-    assert len(rows) == 1 + 2 * 2
-    assert [r[1:3] for r in rows[1:]] == [["0", "A"], ["0", "D"], ["1", "A"], ["1", "D"]]
-    assert float(rows[3][0]) == pytest.approx(1 / 30, abs=1e-6)
-    assert [float(v) for v in rows[1][3:]] == pytest.approx([0.0, -5.0, 1.5])
+    assert tuple(rows[0]) == TRUTH_HEADER
+    assert TRUTH_HEADER == (
+        "t_s", "frame", "cone", "dx_m", "dy_m", "dz_m", "heading_deg", "monitored"
+    )  # fmt: skip
+    assert len(rows) == 1 + 2 * 4
+    assert [r[1:3] for r in rows[1:5]] == [["0", "A"], ["0", "B"], ["0", "C"], ["0", "D"]]
+    assert [r[7] for r in rows[1:5]] == ["1", "0", "0", "1"]
+    assert float(rows[5][0]) == pytest.approx(1 / 30, abs=1e-6)
+    assert [float(v) for v in rows[1][3:7]] == pytest.approx([0.0, -5.0, 1.5, 0.0])
+    with (out / "visibility.csv").open() as f:
+        vis = list(csv.reader(f))
+    assert tuple(vis[0]) == VISIBILITY_HEADER
+    assert len(vis) == 1 + 2 * 4 and all(r[5] == "1" for r in vis[1:])
+    assert meta["effects"]["fog"] == 0.0 and meta["motion"]["waves"] is None
+    assert meta["cameras"]["drone-d1"]["motion"]["drift_m"] == pytest.approx(0.3)

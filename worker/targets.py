@@ -29,7 +29,9 @@ def board_corners_m(rows: int, cols: int, marker_size_m: float, gap_m: float) ->
 
 def pair_target_corners_m(pair: Pair) -> dict[int, np.ndarray]:
     """marker id -> its 4x3 corners in its target's frame, for both targets of the pair."""
-    corners = board_corners_m(pair.board_rows, pair.board_cols, pair.marker_size_m, pair.board_gap_m)
+    corners = board_corners_m(
+        pair.board_rows, pair.board_cols, pair.marker_size_m, pair.board_gap_m
+    )
     out = {}
     for ids in (pair.jacket_ids, pair.topside_ids):
         out.update(zip(ids, corners, strict=True))

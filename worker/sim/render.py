@@ -5,6 +5,11 @@ are covered), then the lens distortion is applied by one remap whose map - for e
 pixel, where it lands in the ideal image - is computed once per camera. Projected corners are
 exact to the map's 1/32 px, and a 1920x1080 frame takes about 25 ms on one core.
 
+After the plates come occluders (dark shapes in front of them), then the lens remap, the image
+effects (worker/sim/effects.py: fog, rain, blur, low light, glare), the sensor noise and the radio
+link's JPEG round trip. With exposure_s > 0 every plate is smeared along its own image motion
+during the exposure, alpha included, so a moving plate blurs over a sharp background.
+
 A frame is a pure function of (t_s, seed): rendering the same time twice gives the same bytes.
 """
 
@@ -20,6 +25,7 @@ import numpy as np
 from db.site import dictionary_id
 from worker.calibration import Calibration
 from worker.geometry import marker_object_points
+from worker.sim.effects import EffectsPipeline, ImageEffects, smear_kernel
 
 WHITE = 225  # plate white and black, short of saturation so noise stays symmetric
 BLACK = 30
@@ -53,6 +59,15 @@ class Panel:
     bgr: tuple[int, int, int]
 
 
+@dataclass(frozen=True)
+class Occluder:
+    """A dark convex polygon in front of the plates (a sling, a rope, a rigger); vertices_at
+    gives None while it is away."""
+
+    vertices_at: Callable[[float], np.ndarray | None]  # (n, 3) float64, vessel axes
+    bgr: tuple[int, int, int]
+
+
 class CameraRenderer:
     """One camera looking at markers and panels; see the module docstring for the method.
 
@@ -73,6 +88,8 @@ class CameraRenderer:
         supersample: int = 2,
         motion: Callable[[float], Pose] | None = None,
         clutter: bool = True,
+        occluders: Sequence[Occluder] = (),
+        effects: ImageEffects | None = None,
     ):
         self.calibration = calibration
         self.K = np.asarray(calibration.K, dtype=np.float64)
@@ -81,6 +98,8 @@ class CameraRenderer:
         self.pose = pose
         self.markers = tuple(markers)
         self.panels = tuple(panels)
+        self.occluders = tuple(occluders)
+        self.effects = effects if effects is not None else ImageEffects()
         self.motion = motion
         self.seed = int(seed)
         self.supersample = int(supersample)
@@ -97,7 +116,9 @@ class CameraRenderer:
             if clutter
             else np.full((h, w, 3), 128, np.uint8)
         )
-        self._noise = _noise_bank(self.size_px, noise_sigma, np.random.default_rng([self.seed, 2]))
+        self._pipeline = EffectsPipeline(self.effects, self.size_px, self.seed)
+        sigma = self.effects.noise_sigma(noise_sigma)
+        self._noise = _noise_bank(self.size_px, sigma, np.random.default_rng([self.seed, 2]))
 
     # ------------------------------------------------------------ geometry
 
@@ -114,6 +135,29 @@ class CameraRenderer:
         to_cam = cam.position_m - pose.position_m
         cos_limit = math.cos(math.radians(MAX_VIEW_ANGLE_DEG))
         return float(pose.R[:, 2] @ to_cam) > cos_limit * float(np.linalg.norm(to_cam))
+
+    def project_px(self, points_m: np.ndarray, t_s: float) -> np.ndarray | None:
+        """Points (n, 3) of the camera's still frame into the image with the lens distortion
+        (n, 2); None if any is behind the camera."""
+        cam = self.camera_pose(t_s)
+        p = self._to_camera(points_m, cam)
+        if np.any(p[:, 2] <= NEAR_M):
+            return None
+        px, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), self.K, self.dist)
+        return px.reshape(-1, 2)
+
+    def facing(self, pose: Pose, t_s: float) -> bool:
+        """Whether a plate at pose faces the camera closely enough to be drawn."""
+        return self._facing(pose, self.camera_pose(t_s))
+
+    def occluder_polygons_px(self, t_s: float) -> list[np.ndarray]:
+        """The occluders present at t_s, projected like marker_corners_px: (k, 2) each."""
+        out = []
+        for o in self.occluders:
+            vertices = o.vertices_at(t_s)
+            if vertices is not None and (px := self.project_px(vertices, t_s)) is not None:
+                out.append(px)
+        return out
 
     def marker_corners_px(self, t_s: float) -> dict[int, np.ndarray]:
         """Black-square corners (4x2, TL TR BR BL) of every marker facing the camera and inside
@@ -149,9 +193,31 @@ class CameraRenderer:
         plates = [(m, m.pose_at(t_s)) for m in self.markers]
         plates = [(m, pose) for m, pose in plates if self._facing(pose, cam)]
         for m, pose in _far_to_near(plates, [pose.position_m for _, pose in plates], cam):
-            self._draw_marker(ideal, m, pose, cam)
+            self._draw_marker(ideal, m, pose, cam, self._smear_px(m, t_s))
+        for o in self.occluders:
+            vertices = o.vertices_at(t_s)
+            if vertices is not None:
+                self._draw_panel(ideal, vertices, o.bgr, cam)
         frame = ideal if self._maps is None else cv2.remap(ideal, *self._maps, cv2.INTER_LINEAR)
-        return self._add_noise(frame, t_s)
+        if not self.effects.is_clean:
+            self._pipeline.apply(frame, t_s)
+        return self._pipeline.link(self._add_noise(frame, t_s))
+
+    def _smear_px(self, m: MarkerSpec, t_s: float) -> np.ndarray | None:
+        """How far the plate's image moves during the exposure centred on t_s (ideal px)."""
+        half = 0.5 * self.effects.exposure_s
+        if half <= 0:
+            return None
+        ends = []
+        for t in (t_s - half, t_s + half):
+            pose, cam = m.pose_at(t), self.camera_pose(t)
+            uv = self._project_ideal(
+                pose.position_m + marker_object_points(m.size_m) @ pose.R.T, cam
+            )
+            if uv is None:
+                return None
+            ends.append(uv.mean(axis=0))
+        return ends[1] - ends[0]
 
     def _project_ideal(self, points_m: np.ndarray, cam: Pose) -> np.ndarray | None:
         """Pinhole projection into the padded ideal image, (n, 2); None if behind the camera."""
@@ -168,7 +234,14 @@ class CameraRenderer:
         pts = np.round(np.clip(uv, -1e5, 1e5) * 16).astype(np.int32)
         cv2.fillConvexPoly(ideal, pts, bgr, lineType=cv2.LINE_AA, shift=4)
 
-    def _draw_marker(self, ideal: np.ndarray, m: MarkerSpec, pose: Pose, cam: Pose) -> None:
+    def _draw_marker(
+        self,
+        ideal: np.ndarray,
+        m: MarkerSpec,
+        pose: Pose,
+        cam: Pose,
+        smear_px: np.ndarray | None = None,
+    ) -> None:
         modules = self._modules + 2 * m.quiet_modules
         plate_m = m.size_m * modules / self._modules
         corners = pose.position_m + marker_object_points(plate_m) @ pose.R.T
@@ -176,8 +249,10 @@ class CameraRenderer:
         if uv is None:
             return
         h, w = ideal.shape[:2]
-        x0, y0 = np.floor(uv.min(axis=0)).astype(int) - 2
-        x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 3
+        kernel = None if smear_px is None else smear_kernel(smear_px)
+        pad = 2 if kernel is None else 2 + kernel.shape[0] // 2
+        x0, y0 = np.floor(uv.min(axis=0)).astype(int) - pad
+        x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + pad + 1
         x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
         if x1 <= x0 or y1 <= y0:
             return
@@ -193,6 +268,8 @@ class CameraRenderer:
         patch = cv2.warpPerspective(texture, H, size, flags=cv2.INTER_LINEAR, borderValue=0)
         if ss > 1:
             patch = cv2.resize(patch, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+        if kernel is not None:  # premultiplied grey and alpha smear together
+            patch = cv2.filter2D(patch, -1, kernel, borderType=cv2.BORDER_CONSTANT)
         grey, alpha = patch[..., :1].astype(np.float32), patch[..., 1:].astype(np.float32) / 255
         roi = ideal[y0:y1, x0:x1]
         roi[:] = np.clip(roi * (1.0 - alpha) + grey + 0.5, 0, 255).astype(np.uint8)

@@ -1,24 +1,29 @@
-"""Ground-truth scenes: the site geometry of configurations 1 and 2 and the DP moves of
-procedures 5-7 (thesis 4.3, 5.3, Table 5.2). Pure data and numpy; nothing here renders.
+"""Ground-truth scenes: the site geometry of configurations 1 and 2, procedures 1-8 (thesis 4.3,
+5.3, Tables 5.1, 5.2) and their image effects. Pure data and numpy; nothing here renders.
 
 World frame: vessel axes (x port, y astern, z up) fixed to the jacket, origin at the topside's
-reference point when set down, z = 0 at the top of the jacket legs. During procedures 5-7 the
-vessel only translates, so vessel axes and world axes stay parallel. A camera on the vessel stern
-moves with the vessel (and so with the topside, apart from the crane's hoist dz); a drone holds
-its position over the jacket.
+centre when set down, z = 0 at the top of the jacket legs. The vessel translates (DP moves, waves)
+but does not turn, so vessel axes and world axes stay parallel; the topside may yaw on the hooks
+(procedure 8). A camera on the vessel stern moves with the vessel (the topside moves relative to
+it only by the crane: height, sway, yaw); a drone holds its position over the jacket, with a
+little drift and shake.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
-from dataclasses import dataclass, field, replace
-from functools import cache
+from dataclasses import asdict, dataclass, field, replace
+from functools import cache, cached_property
 from typing import Literal
 
 import numpy as np
 
 from db.site import Cone
 from worker.geometry import camera_rotation, marker_object_points, yaw_matrix
+from worker.sim.effects import ImageEffects
+from worker.sim.waves import WaveField, WaveSpec
+from worker.targets import board_corners_m
 
 DICTIONARY = "DICT_ARUCO_MIP_36h12"
 MARKER_BITS = 6  # data modules per side of an ARUCO_MIP_36h12 marker
@@ -115,15 +120,247 @@ def _leg_distance_m(tau_s: np.ndarray, length_m: float, v_mps: float, ramp_s: fl
 
 
 PROCEDURE_WAYPOINTS_M: dict[int, tuple[tuple[float, float], ...]] = {
+    1: ((0.0, -20.0), (0.0, 0.0)),
+    2: ((0.0, 0.0), (10.0, 0.0)),
+    3: ((0.0, 0.0),),
+    4: ((0.0, 0.0),),
     5: ((0.0, -5.0), (0.0, 0.0)),
     6: ((0.0, 0.0), (5.0, 0.0), (0.0, 0.0)),
     7: ((0.0, 0.0), (0.0, -3.0), (3.0, -3.0), (3.0, 0.0), (0.0, 0.0)),
+    8: ((0.0, 0.0),),
 }
 PROCEDURE_TEXT = {
+    1: "start 20 m ahead, move 20 m astern to the final position",
+    2: "start above the jacket, move 10 m to port",
+    3: "hold position under waves (JONSWAP Hs 1 m, Tp 8 s, heading 135, spreading 4)",
+    4: "hold position under waves (JONSWAP Hs 1 m, Tp 10 s, heading 135, spreading 4)",
     5: "start 5 m ahead, move 5 m astern to the final position",
     6: "from above the jacket 5 m to port and back",
     7: "3 m square: ahead, port, astern, starboard",
+    8: "set-down from 3 m to 0 with the topside swaying and yawing on the hooks",
 }
+STATION_KEEPING_S = 45.0  # procedures 3 and 4: long enough for several wave groups
+WAVES: dict[int, WaveSpec] = {
+    3: WaveSpec(hs_m=1.0, tp_s=8.0, heading_deg=135.0, spreading_s=4.0, seed=3),
+    4: WaveSpec(hs_m=1.0, tp_s=10.0, heading_deg=135.0, spreading_s=4.0, seed=4),
+}
+SET_DOWN_FROM_M = 3.0
+LOWERING_MPS = 0.1
+LOWERING_START_S = 6.0  # the topside sways at full height for a while before it is lowered
+DRONE_DRIFT_M = 0.3  # bounds of a drone's slow station-keeping drift, per axis
+DRONE_DRIFT_DEG = 0.3
+DRONE_SHAKE_DEG = 0.1  # bound of its fast shake, per axis
+MIN_MARKER_PX = 20.0  # at HD: below this a long lens is chosen and the markers may leave the view
+
+
+@dataclass(frozen=True)
+class Lowering:
+    """The crane lowering the topside from from_m to to_m above set-down, cosine ramps."""
+
+    from_m: float = SET_DOWN_FROM_M
+    to_m: float = 0.0
+    speed_mps: float = LOWERING_MPS
+    start_s: float = LOWERING_START_S
+    ramp_s: float = RAMP_S
+
+    @property
+    def end_s(self) -> float:
+        length = abs(self.from_m - self.to_m)
+        return self.start_s + length / self.speed_mps + min(self.ramp_s, length / self.speed_mps)
+
+    def dz_m(self, t_s: np.ndarray) -> np.ndarray:
+        length = abs(self.from_m - self.to_m)
+        ramp_s = min(self.ramp_s, length / self.speed_mps)
+        tau = np.clip(np.asarray(t_s, dtype=np.float64) - self.start_s, 0.0, None)
+        s = _leg_distance_m(tau, length, self.speed_mps, ramp_s)
+        return self.from_m + np.sign(self.to_m - self.from_m) * s
+
+
+@dataclass(frozen=True)
+class Sway:
+    """The topside swinging on the hooks relative to the vessel: a horizontal pendulum motion and
+    a yaw oscillation about its centre, both fading out over the last fade_m of the height (the
+    cone tips are then in their buckets and guide it in)."""
+
+    amplitude_m: tuple[float, float] = (0.25, 0.2)
+    period_s: tuple[float, float] = (14.0, 19.0)
+    yaw_amplitude_deg: float = 0.3
+    yaw_period_s: float = 30.0
+    fade_m: float = CONE_S_M
+
+    def at(self, t_s: np.ndarray, dz_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(horizontal sway (n, 2) m, yaw (n,) deg) at times t_s with heights dz_m."""
+        t = np.asarray(t_s, dtype=np.float64)
+        fade = np.clip(np.asarray(dz_m, dtype=np.float64) / self.fade_m, 0.0, 1.0)
+        xy = np.stack(
+            [
+                self.amplitude_m[0] * np.sin(2 * math.pi * t / self.period_s[0]),
+                self.amplitude_m[1] * np.sin(2 * math.pi * t / self.period_s[1] + 1.0),
+            ],
+            axis=1,
+        )
+        yaw = self.yaw_amplitude_deg * np.sin(2 * math.pi * t / self.yaw_period_s + 0.5)
+        return xy * fade[:, None], yaw * fade
+
+    def to_json(self) -> dict:
+        return {
+            "amplitude_m": list(self.amplitude_m),
+            "period_s": list(self.period_s),
+            "yaw_amplitude_deg": self.yaw_amplitude_deg,
+            "yaw_period_s": self.yaw_period_s,
+            "fade_m": self.fade_m,
+        }
+
+
+@dataclass(frozen=True)
+class SceneMotion:
+    """The topside's rigid motion relative to the jacket, split by who carries it.
+
+    vessel: the DP path plus the wave motion (the stern cameras and the cranes ride on it);
+    hoist: the topside relative to the vessel (crane height and sway on the hooks); yaw: the
+    topside's turn about its centre on the hooks. The topside centre moves by vessel + hoist; a
+    topside point p at set-down is at R(yaw) p + vessel + hoist.
+    """
+
+    trajectory: Trajectory
+    hold_until_s: float = 0.0
+    lowering: Lowering | None = None
+    waves: WaveSpec | None = None
+    sway: Sway | None = None
+
+    @cached_property
+    def wave_field(self) -> WaveField | None:
+        return None if self.waves is None else WaveField(self.waves)
+
+    @property
+    def duration_s(self) -> float:
+        end = max(self.trajectory.duration_s, self.hold_until_s)
+        if self.lowering is not None:
+            end = max(end, self.lowering.end_s + 2 * self.trajectory.hold_s)
+        return float(end)
+
+    def dz_m(self, t_s: np.ndarray) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
+        if self.lowering is None:
+            return np.full(t.size, self.trajectory.dz_m)
+        return self.lowering.dz_m(t)
+
+    def vessel_m(self, t_s: np.ndarray) -> np.ndarray:
+        """The vessel's displacement from its set-down position: (n,) -> (n, 3)."""
+        t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
+        out = self.trajectory.truth_array(t)
+        out[:, 2] = 0.0
+        if self.wave_field is not None:
+            out += self.wave_field.displacement_m(t)
+        return out
+
+    def hoist_m(self, t_s: np.ndarray) -> np.ndarray:
+        """The topside centre relative to the vessel, from set-down: (n,) -> (n, 3)."""
+        t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
+        out = np.zeros((t.size, 3))
+        out[:, 2] = self.dz_m(t)
+        if self.sway is not None:
+            out[:, :2] = self.sway.at(t, out[:, 2])[0]
+        return out
+
+    def yaw_deg(self, t_s: np.ndarray) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
+        if self.sway is None:
+            return np.zeros(t.size)
+        return self.sway.at(t, self.dz_m(t))[1]
+
+    def truth_array(self, t_s: np.ndarray) -> np.ndarray:
+        """The topside centre's translation from set-down: (n,) -> (n, 3)."""
+        return self.vessel_m(t_s) + self.hoist_m(t_s)
+
+    def point_offsets_m(self, t_s: np.ndarray, points_m: np.ndarray) -> np.ndarray:
+        """How far topside points (k, 3), nominal at set-down, have moved: (n, k, 3)."""
+        p = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+        t = self.truth_array(t_s)
+        a = np.radians(self.yaw_deg(t_s))
+        c, s = np.cos(a)[:, None], np.sin(a)[:, None]
+        rotated = np.stack(
+            [
+                c * p[:, 0] - s * p[:, 1],
+                s * p[:, 0] + c * p[:, 1],
+                np.broadcast_to(p[:, 2], (c.size, p.shape[0])),
+            ],
+            axis=2,
+        )
+        return rotated + t[:, None, :] - p[None, :, :]
+
+    def part_transform(
+        self, t_s: float, mount: Mount, which: Literal["jacket", "topside"]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(R 3x3, shift (3,)): a part's point p (world, at set-down) is at R p + shift in the
+        still frame of a camera on `mount` (the vessel's for a stern camera, world for a drone)."""
+        t = np.array([t_s])
+        carrier = self.vessel_m(t)[0] if mount == "vessel" else np.zeros(3)
+        if which == "jacket":
+            return np.eye(3), -carrier
+        return yaw_matrix(float(self.yaw_deg(t)[0])), self.truth_array(t)[0] - carrier
+
+    def to_json(self) -> dict:
+        return {
+            "waypoints_m": self.trajectory.waypoints_m.tolist(),
+            "speed_mps": self.trajectory.speed_mps,
+            "hold_dz_m": None if self.lowering is not None else self.trajectory.dz_m,
+            "hold_until_s": self.hold_until_s,
+            "lowering": None if self.lowering is None else asdict(self.lowering),
+            "waves": None if self.waves is None else self.waves.to_json(),
+            "sway": None if self.sway is None else self.sway.to_json(),
+        }
+
+
+@dataclass(frozen=True)
+class CameraMotion:
+    """A drone holding station imperfectly (the thesis assumed a fixed point): a slow drift of
+    position and attitude and a fast small shake, sums of seeded sinusoids, so bounded: each
+    position axis within drift_m, each rotation within drift_deg + shake_deg."""
+
+    drift_m: float = DRONE_DRIFT_M
+    drift_deg: float = DRONE_DRIFT_DEG
+    shake_deg: float = DRONE_SHAKE_DEG
+    seed: int = 0
+
+    @cached_property
+    def _terms(self) -> tuple[np.ndarray, ...]:
+        rng = np.random.default_rng([self.seed, 21])
+        drift_w = 2 * math.pi / rng.uniform(20.0, 60.0, (2, 6))  # 2 terms x (3 position, 3 angle)
+        drift_phase = rng.uniform(0, 2 * math.pi, (2, 6))
+        shake_w = 2 * math.pi / rng.uniform(0.15, 1.2, (3, 3))  # 3 terms x 3 angles
+        shake_phase = rng.uniform(0, 2 * math.pi, (3, 3))
+        return drift_w, drift_phase, shake_w, shake_phase
+
+    def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(position offset (3,) m, rotation 3x3 pre-multiplied on the camera's axes)."""
+        drift_w, drift_phase, shake_w, shake_phase = self._terms
+        drift = np.sin(drift_w * t_s + drift_phase).sum(axis=0) / 2  # each in -1..1
+        shake = np.sin(shake_w * t_s + shake_phase).sum(axis=0) / 3
+        position = self.drift_m * drift[:3]
+        angles = np.radians(self.drift_deg * drift[3:] + self.shake_deg * shake)
+        return position, _rotation_from_vector(angles)
+
+    @property
+    def bound_rad(self) -> float:
+        return math.radians(self.drift_deg + self.shake_deg)
+
+    def to_json(self) -> dict:
+        return {
+            "drift_m": self.drift_m,
+            "drift_deg": self.drift_deg,
+            "shake_deg": self.shake_deg,
+            "seed": self.seed,
+        }
+
+
+def _rotation_from_vector(v: np.ndarray) -> np.ndarray:
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-15:
+        return np.eye(3)
+    k = v / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
 
 
 # ---------------------------------------------------------------- site geometry
@@ -131,7 +368,8 @@ PROCEDURE_TEXT = {
 
 @dataclass(frozen=True)
 class PairSpec:
-    """A marker pair on one face of a leg; its plates face their camera horizontally."""
+    """A marker pair on one face of a leg; its targets face their camera horizontally. A target
+    is one marker or a board of rows x cols markers (worker/targets.py)."""
 
     id: str
     cone: str
@@ -140,15 +378,34 @@ class PairSpec:
     yaw_deg: float  # the jacket marker's x axis from vessel x, as a camera yaw
     marker_size_m: float
     h_m: float
+    board_rows: int = 1
+    board_cols: int = 1
+    board_gap_m: float = 0.0
 
     @property
     def marker_axes(self) -> np.ndarray:
         """R_VM of both markers: x = camera x', y up, z towards the camera, in vessel axes (3x3)."""
         return yaw_matrix(self.yaw_deg) @ np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
 
+    @property
+    def board_size(self) -> int:
+        return self.board_rows * self.board_cols
+
+    def target_side_m(self) -> float:
+        """The black extent of a target: the marker, or the board's rows x cols markers."""
+        n = max(self.board_rows, self.board_cols)
+        return n * self.marker_size_m + (n - 1) * self.board_gap_m
+
     def plate_size_m(self) -> float:
         module = self.marker_size_m / (MARKER_BITS + 2)
-        return self.marker_size_m + 2 * QUIET_MODULES * module
+        return self.target_side_m() + 2 * QUIET_MODULES * module
+
+    def marker_centres_local_m(self) -> np.ndarray:
+        """Each board marker's centre in the target frame, in id order: (rows * cols, 3)."""
+        corners = board_corners_m(
+            self.board_rows, self.board_cols, self.marker_size_m, self.board_gap_m
+        )
+        return corners.mean(axis=1)
 
 
 @dataclass(frozen=True)
@@ -162,6 +419,8 @@ class CameraSpec:
     axes: tuple[str, ...]
     position_m: np.ndarray = field(default_factory=lambda: np.zeros(3))  # at set-down, world
     focal_hd_px: float = 0.0  # the HD lens, fitted so the pair stays in view
+    keeps_view: bool = True  # False: the lens is long enough for MIN_MARKER_PX and the pair
+    # leaves the view for part of the envelope
 
     @property
     def camera_axes(self) -> np.ndarray:
@@ -178,6 +437,7 @@ class Layout:
     cones: tuple[Cone, ...]
     pairs: tuple[PairSpec, ...]
     cameras: tuple[CameraSpec, ...]
+    envelope: str = "p5-7"
 
     def cone(self, name: str) -> Cone:
         return next(c for c in self.cones if c.name == name)
@@ -204,39 +464,94 @@ def _view_horizontal(yaw_deg: float) -> np.ndarray:
 
 
 def marker_centre_m(cone: Cone, pair: PairSpec, which: Literal["jacket", "topside"]) -> np.ndarray:
-    """A marker centre in world at set-down: on its leg face, towards its camera (3,)."""
+    """A target's centre in world at set-down: on its leg face, towards its camera (3,)."""
     face = np.array([cone.x_m, cone.y_m, 0.0]) - PLATE_STANDOFF_M * _view_horizontal(pair.yaw_deg)
     z = H_UPPER_M if which == "topside" else H_UPPER_M - pair.h_m
     return face + np.array([0.0, 0.0, z])
 
 
 def offset_m(dxyz_m: np.ndarray, mount: Mount, which: Literal["jacket", "topside"]) -> np.ndarray:
-    """How far a scene part has moved relative to a camera on `mount` for a topside offset."""
+    """How far a scene part has moved relative to a camera on `mount` for a topside offset, when
+    the vessel only translates (dx, dy) and the crane holds dz: procedures 1, 2, 5-7."""
     d = np.asarray(dxyz_m, dtype=np.float64).reshape(3)
     if mount == "drone":
         return d if which == "topside" else np.zeros(3)
     return np.array([0.0, 0.0, d[2]]) if which == "topside" else np.array([-d[0], -d[1], 0.0])
 
 
-def plate_corners_m(centre_m: np.ndarray, pair: PairSpec) -> np.ndarray:
-    """The four plate corners (quiet zone included) in world, TL TR BR BL (4x3)."""
-    return centre_m + marker_object_points(pair.plate_size_m()) @ pair.marker_axes.T
+def plate_corners_m(
+    centre_m: np.ndarray, pair: PairSpec, R: np.ndarray | None = None
+) -> np.ndarray:
+    """The four corners of a target's plate (quiet zone included) in world, TL TR BR BL (4x3)."""
+    axes = pair.marker_axes if R is None else R @ pair.marker_axes
+    return centre_m + marker_object_points(pair.plate_size_m()) @ axes.T
 
 
-def _envelope_offsets_m() -> np.ndarray:
-    """Every waypoint of procedures 5-7 at the hold height: the extremes of any projection."""
-    pts = {p for wps in PROCEDURE_WAYPOINTS_M.values() for p in wps}
-    return np.array([(x, y, HOLD_DZ_M) for x, y in sorted(pts)])
+ENVELOPES = ("p5-7", "p3-4-8", "p1", "p2")
+# An envelope pose: (vessel displacement (3,), topside relative to the vessel (3,), yaw deg).
+EnvelopePose = tuple[tuple[float, float, float], tuple[float, float, float], float]
 
 
-def _relative_corners_m(cone: Cone, pair: PairSpec, mount: Mount) -> np.ndarray:
-    """Plate corners of both markers over the envelope, in the camera's still frame (n, 3)."""
+@cache
+def wave_bounds_m(duration_s: float = STATION_KEEPING_S) -> np.ndarray:
+    """The largest |wave motion| per axis of procedures 3 and 4 over their length, (3,)."""
+    t = np.arange(0.0, duration_s + 1.0, 0.05)
+    return np.max([np.abs(WaveField(w).displacement_m(t)).max(axis=0) for w in WAVES.values()], 0)
+
+
+@cache
+def envelope_poses(envelope: str) -> tuple[EnvelopePose, ...]:
+    """The extremes of the motion a layout must keep in view.
+
+    p5-7: every waypoint of procedures 5-7 at the hold height (the DP moves near the jacket).
+    p3-4-8: the wave motion of procedures 3-4 (its bounding box, at the hold height) and
+    procedure 8's sway and yaw at 3 m, and set-down.
+    p1, p2: the waypoints of that procedure at the hold height.
+    Procedures 5-7 keep a layout of their own so their lenses stay as long as before: the
+    measurement's few-mm accuracy there depends on the marker size in pixels."""
+    hold = (0.0, 0.0, HOLD_DZ_M)
+    if envelope in ("p1", "p2"):
+        wps = PROCEDURE_WAYPOINTS_M[int(envelope[1])]
+        return tuple(((x, y, 0.0), hold, 0.0) for x, y in wps)
+    if envelope == "p5-7":
+        pts = sorted({p for k in (5, 6, 7) for p in PROCEDURE_WAYPOINTS_M[k]})
+        return tuple(((x, y, 0.0), hold, 0.0) for x, y in pts)
+    if envelope != "p3-4-8":
+        raise ValueError(f"unknown envelope '{envelope}' (known: {', '.join(ENVELOPES)})")
+    out: list[EnvelopePose] = [((0.0, 0.0, 0.0), hold, 0.0)]
+    b = 1.05 * wave_bounds_m()
+    for sx, sy, sz in itertools.product((-1, 1), repeat=3):
+        out.append(((sx * b[0], sy * b[1], sz * b[2]), hold, 0.0))
+    sway = Sway()
+    ax, ay = sway.amplitude_m
+    for sx, sy, sa in itertools.product((-1, 1), repeat=3):
+        out.append(
+            ((0.0, 0.0, 0.0), (sx * ax, sy * ay, SET_DOWN_FROM_M), sa * sway.yaw_amplitude_deg)
+        )
+    out.append(((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0))
+    return tuple(out)
+
+
+def _drift_offsets_m(mount: Mount) -> np.ndarray:
+    if mount != "drone":
+        return np.zeros((1, 3))
+    return DRONE_DRIFT_M * np.array(list(itertools.product((-1.0, 1.0), repeat=3)))
+
+
+def _relative_corners_m(cone: Cone, pair: PairSpec, mount: Mount, envelope: str) -> np.ndarray:
+    """Plate corners of both targets over the envelope, in the camera's still frame (n, 3), with
+    a drone's drift box applied as the opposite motion of the scene."""
     out = []
-    for d in _envelope_offsets_m():
-        for which in ("jacket", "topside"):
-            centre = marker_centre_m(cone, pair, which) + offset_m(d, mount, which)
-            out.append(plate_corners_m(centre, pair))
-    return np.concatenate(out)
+    jacket0 = marker_centre_m(cone, pair, "jacket")
+    topside0 = marker_centre_m(cone, pair, "topside")
+    for vessel, hoist, yaw in envelope_poses(envelope):
+        carrier = np.array(vessel) if mount == "vessel" else np.zeros(3)
+        R = yaw_matrix(yaw)
+        jacket = plate_corners_m(jacket0 - carrier, pair)
+        topside = plate_corners_m(R @ topside0 + np.array(vessel) + hoist - carrier, pair, R)
+        out += [jacket, topside]
+    corners = np.concatenate(out)
+    return np.concatenate([corners - d for d in _drift_offsets_m(mount)])
 
 
 def _normalised(points_m: np.ndarray, position_m: np.ndarray, R_VC: np.ndarray) -> np.ndarray:
@@ -244,13 +559,13 @@ def _normalised(points_m: np.ndarray, position_m: np.ndarray, R_VC: np.ndarray) 
     return p[:, :2] / p[:, 2:3]
 
 
-def place_camera(cone: Cone, pair: PairSpec, cam: CameraSpec) -> np.ndarray:
+def place_camera(cone: Cone, pair: PairSpec, cam: CameraSpec, envelope: str = "p5-7") -> np.ndarray:
     """The camera position (3,) that centres its pair's whole motion envelope in the image.
 
     The yaw and pitch are given; the lateral offset and height are solved so the extreme plate
     corners sit symmetrically about the optical axis, which maximises the usable focal length.
     """
-    corners = _relative_corners_m(cone, pair, cam.mount)
+    corners = _relative_corners_m(cone, pair, cam.mount, envelope)
     R = cam.camera_axes
     forward = _view_horizontal(cam.yaw_deg)
     right = yaw_matrix(cam.yaw_deg) @ np.array([1.0, 0.0, 0.0])
@@ -279,14 +594,26 @@ def _bisect(f, lo: float, hi: float, steps: int = 60) -> float:
     return 0.5 * (lo + hi)
 
 
-def fit_focal_px(cone: Cone, pair: PairSpec, cam: CameraSpec, size_px: tuple[int, int]) -> float:
-    """The longest focal length (10 px steps) keeping the envelope inside the image margin."""
-    corners = _relative_corners_m(cone, pair, cam.mount)
+def fit_focal_px(
+    cone: Cone, pair: PairSpec, cam: CameraSpec, size_px: tuple[int, int], envelope: str = "p5-7"
+) -> tuple[float, bool]:
+    """(focal px in 10 px steps, whether the envelope stays in view): the longest focal length
+    keeping every plate corner inside the image margin, a drone's attitude wobble included - or,
+    when that leaves the target smaller than MIN_MARKER_PX somewhere, the shortest that does not."""
+    corners = _relative_corners_m(cone, pair, cam.mount, envelope)
     n = np.abs(_normalised(corners, cam.position_m, cam.camera_axes))
+    wobble = math.radians(DRONE_DRIFT_DEG + DRONE_SHAKE_DEG) if cam.mount == "drone" else 0.0
+    n = n + wobble * (1.0 + n**2)
     w, h = size_px
     limit_x = (w / 2 - IMAGE_MARGIN_PX) / n[:, 0].max()
     limit = min(limit_x, (h / 2 - IMAGE_MARGIN_PX) / n[:, 1].max())
-    return float(math.floor(limit / 10.0) * 10.0)
+    quads = _normalised(corners, cam.position_m, cam.camera_axes).reshape(-1, 4, 2)
+    sides = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(axis=1)
+    black = pair.target_side_m() / pair.plate_size_m()
+    needed = MIN_MARKER_PX / (sides.min() * black)
+    if limit >= needed:
+        return float(math.floor(limit / 10.0) * 10.0), True
+    return float(math.ceil(needed / 10.0) * 10.0), False
 
 
 def _axes(yaw_deg: float) -> tuple[str, ...]:
@@ -315,26 +642,101 @@ _DESCRIPTIONS = {
     1: "four fixed stern cameras at 45 degrees watch cones A and B, nearest the vessel",
     2: "drones watch the primary cones A and D; a stern camera and a drone on A, two drones on D",
 }
+JACKET_ID_BASE = 10
+TOPSIDE_ID_BASE = 14
+IDS_PER_PAIR = 8  # room for a 2 x 2 board on each side
 
 
 @cache
-def build_layout(configuration: int, marker_size_m: float = 1.0, h_m: float = H_M) -> Layout:
+def build_layout(
+    configuration: int,
+    marker_size_m: float = 1.0,
+    h_m: float = H_M,
+    envelope: str = "p5-7",
+    board: tuple[int, int, float] = (1, 1, 0.0),
+) -> Layout:
+    """The cameras fitted over `envelope`; a board target gets the cameras of a single marker of
+    the board's extent, so a board scene and its single-marker twin share their lenses."""
+    rows, cols, gap_m = board
+    if rows * cols > TOPSIDE_ID_BASE - JACKET_ID_BASE:
+        raise ValueError(f"a board of {rows} x {cols} markers does not fit the id numbering")
+    if rows * cols > 1:
+        n = max(rows, cols)
+        single = build_layout(configuration, n * marker_size_m + (n - 1) * gap_m, h_m, envelope)
+        pairs = tuple(
+            replace(
+                p, marker_size_m=marker_size_m, board_rows=rows, board_cols=cols, board_gap_m=gap_m
+            )
+            for p in single.pairs
+        )
+        return replace(single, pairs=pairs)
     cones = topside_cones()
     by_name = {c.name: c for c in cones}
     pairs, cameras = [], []
     for k, (cam_id, pair_id, cone, mount, yaw, pitch, range_m) in enumerate(
         _CAMERA_TABLE[configuration]
     ):
-        pair = PairSpec(pair_id, cone, 10 + 2 * k, 11 + 2 * k, yaw, marker_size_m, h_m)
+        pair = PairSpec(
+            pair_id,
+            cone,
+            JACKET_ID_BASE + IDS_PER_PAIR * k,
+            TOPSIDE_ID_BASE + IDS_PER_PAIR * k,
+            yaw,
+            marker_size_m,
+            h_m,
+            rows,
+            cols,
+            gap_m,
+        )
         cam = CameraSpec(cam_id, pair_id, mount, yaw, pitch, range_m, _axes(yaw))
-        cam = replace(cam, position_m=place_camera(by_name[cone], pair, cam))
-        cam = replace(cam, focal_hd_px=fit_focal_px(by_name[cone], pair, cam, HD_SIZE_PX))
+        cam = replace(cam, position_m=place_camera(by_name[cone], pair, cam, envelope))
+        focal, keeps = fit_focal_px(by_name[cone], pair, cam, HD_SIZE_PX, envelope)
+        cam = replace(cam, focal_hd_px=focal, keeps_view=keeps)
         pairs.append(pair)
         cameras.append(cam)
-    return Layout(configuration, _DESCRIPTIONS[configuration], cones, tuple(pairs), tuple(cameras))
+    return Layout(
+        configuration,
+        _DESCRIPTIONS[configuration],
+        cones,
+        tuple(pairs),
+        tuple(cameras),
+        envelope,
+    )
 
 
 # ---------------------------------------------------------------- scenarios
+
+
+@dataclass(frozen=True)
+class OccluderSpec:
+    """A dark shape just in front of one target - a sling, a rope, a rigger: a convex polygon in
+    the target's frame (m; x right, y up), moved from start_m to end_m at constant speed over the
+    fractions [start, end] of the scene's duration, with a sideways wobble, absent otherwise."""
+
+    pair: str
+    which: Literal["jacket", "topside"]
+    polygon_m: tuple[tuple[float, float], ...]
+    start_m: tuple[float, float] = (0.0, 0.0)
+    end_m: tuple[float, float] = (0.0, 0.0)
+    start: float = 0.0
+    end: float = 1.0
+    wobble_m: float = 0.0
+    wobble_period_s: float = 2.5
+    standoff_m: float = 0.15  # in front of the face, towards the camera
+    bgr: tuple[int, int, int] = (34, 36, 40)
+
+    def polygon_at(self, t_s: float, duration_s: float) -> np.ndarray | None:
+        """The polygon (k, 2) in the target frame at t_s, None when the shape is away."""
+        f = t_s / duration_s if duration_s > 0 else 0.0
+        if not self.start <= f <= self.end:
+            return None
+        u = 0.0 if self.end <= self.start else (f - self.start) / (self.end - self.start)
+        shift = (1 - u) * np.array(self.start_m) + u * np.array(self.end_m)
+        shift[0] += self.wobble_m * math.sin(2 * math.pi * t_s / self.wobble_period_s)
+        return np.array(self.polygon_m, dtype=np.float64) + shift
+
+    def to_json(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
 
 @dataclass(frozen=True)
@@ -343,10 +745,21 @@ class ScenarioSpec:
     configuration: int
     procedure: int
     description: str
+    effects: ImageEffects = field(default_factory=ImageEffects)
+    occluders: tuple[OccluderSpec, ...] = ()
+    board: tuple[int, int, float] = (1, 1, 0.0)
+    marker_size_m: float = 1.0
+    drone_motion: bool = True
+
+    @property
+    def envelope(self) -> str:
+        if self.procedure in (1, 2):
+            return f"p{self.procedure}"
+        return "p5-7" if self.procedure in (5, 6, 7) else "p3-4-8"
 
     @property
     def layout(self) -> Layout:
-        return build_layout(self.configuration)
+        return build_layout(self.configuration, self.marker_size_m, H_M, self.envelope, self.board)
 
     def trajectory(
         self, speed_mps: float = DP_SPEED_MPS, *, ramp_s: float = RAMP_S, hold_s: float = HOLD_S
@@ -354,14 +767,92 @@ class ScenarioSpec:
         waypoints = np.array(PROCEDURE_WAYPOINTS_M[self.procedure], dtype=np.float64)
         return Trajectory(waypoints, speed_mps, ramp_s, hold_s, HOLD_DZ_M)
 
+    def motion(
+        self, speed_mps: float = DP_SPEED_MPS, *, ramp_s: float = RAMP_S, hold_s: float = HOLD_S
+    ) -> SceneMotion:
+        """The scene's whole motion; speed_mps is the DP speed (procedures 1, 2, 5-7)."""
+        trajectory = self.trajectory(speed_mps, ramp_s=ramp_s, hold_s=hold_s)
+        if self.procedure in WAVES:
+            return SceneMotion(trajectory, STATION_KEEPING_S, waves=WAVES[self.procedure])
+        if self.procedure == 8:
+            return SceneMotion(trajectory, lowering=Lowering(), sway=Sway())
+        return SceneMotion(trajectory)
 
-SCENARIOS: dict[str, ScenarioSpec] = {
-    f"c{c}-p{p}": ScenarioSpec(
-        f"c{c}-p{p}", c, p, f"configuration {c}, procedure {p}: {PROCEDURE_TEXT[p]}"
+
+FOG_RAIN = ImageEffects(fog=0.5, rain=0.3)
+HARSH = ImageEffects(low_light=0.8, exposure_s=0.12)
+_ROPE = ((-0.04, -2.0), (0.04, -2.0), (0.04, 2.0), (-0.04, 2.0))
+_TAGLINE = ((-0.05, -2.0), (0.05, -2.0), (0.65, 2.0), (0.55, 2.0))
+_RIGGER = ((-0.25, -1.4), (0.25, -1.4), (0.25, 0.4), (-0.25, 0.4))
+# A tarpaulin corner over a target's top-left: all of a board's top-left marker, and on a single
+# marker its top-left quarter and beyond its outline (a dark patch wholly inside a marker would
+# only flip a few bits, which the code corrects).
+_PATCH = ((-0.75, 0.05), (-0.05, 0.05), (-0.05, 0.75), (-0.75, 0.75))
+
+
+def _harsh_occluders(pairs: tuple[str, ...]) -> tuple[OccluderSpec, ...]:
+    """A sling swinging across one topside target, a rigger stepping in front of part of a jacket
+    target, a tag line dragged across another topside target and a rope across the last jacket
+    target: each covers part of a plate for part of the run, every pair is hit once."""
+    return (
+        OccluderSpec(pairs[0], "topside", _ROPE, (-1.2, 0.0), (1.2, 0.0), 0.05, 0.6, 0.05, 3.0),
+        OccluderSpec(pairs[1], "jacket", _RIGGER, (-1.3, 0.0), (-0.35, 0.0), 0.3, 0.95, 0.05, 4.0),
+        OccluderSpec(pairs[2], "topside", _TAGLINE, (-1.4, 0.0), (0.8, 0.0), 0.4, 0.9),
+        OccluderSpec(pairs[3], "jacket", _ROPE, (1.2, 0.0), (-1.2, 0.0), 0.15, 0.7, 0.04, 2.0),
     )
-    for c in (1, 2)
-    for p in (5, 6, 7)
-}
+
+
+def _occluded_patch() -> tuple[OccluderSpec, ...]:
+    return (OccluderSpec("d1", "topside", _PATCH, start=0.2, end=0.8, wobble_m=0.015),)
+
+
+def _scenarios() -> dict[str, ScenarioSpec]:
+    out: dict[str, ScenarioSpec] = {}
+    for c in (1, 2):
+        for p in range(1, 9):
+            text = PROCEDURE_TEXT[p] + (", fog 50 %, rain 30 %" if p in WAVES else "")
+            effects = FOG_RAIN if p in WAVES else ImageEffects()
+            out[f"c{c}-p{p}"] = ScenarioSpec(
+                f"c{c}-p{p}", c, p, f"configuration {c}, procedure {p}: {text}", effects
+            )
+        for p in WAVES:
+            name = f"c{c}-p{p}-clear"
+            out[name] = ScenarioSpec(
+                name, c, p, f"configuration {c}, procedure {p}: {PROCEDURE_TEXT[p]}, clear air"
+            )
+        pairs = tuple(row[1] for row in _CAMERA_TABLE[c])
+        name = f"c{c}-p5-harsh"
+        out[name] = ScenarioSpec(
+            name,
+            c,
+            5,
+            f"configuration {c}, procedure 5 at dusk: dark, 0.12 s exposure smearing the moving "
+            "plates, a sling, a rigger, a tag line and a rope each partly hiding one pair's plate",
+            HARSH,
+            _harsh_occluders(pairs),
+        )
+    out["c2-p5-occluded-board"] = ScenarioSpec(
+        "c2-p5-occluded-board",
+        2,
+        5,
+        "configuration 2, procedure 5 with 2 x 2 boards of 0.44 m markers (0.12 m gap); one "
+        "corner marker of d1's topside board hidden for 60 % of the run",
+        occluders=_occluded_patch(),
+        board=(2, 2, 0.12),
+        marker_size_m=0.44,
+    )
+    out["c2-p5-occluded-single"] = ScenarioSpec(
+        "c2-p5-occluded-single",
+        2,
+        5,
+        "configuration 2, procedure 5, single 1 m markers, the same patch hiding the top-left "
+        "quarter of d1's topside marker for 60 % of the run",
+        occluders=_occluded_patch(),
+    )
+    return out
+
+
+SCENARIOS: dict[str, ScenarioSpec] = _scenarios()
 
 
 # ---------------------------------------------------------------- camera models
