@@ -272,7 +272,7 @@ def run(
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma list of scenarios")
-    p.add_argument("--camera", default="thesis", help="camera model (default thesis 936x594)")
+    p.add_argument("--camera", default="hd", help="camera model (default hd 1920x1080)")
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--work", type=Path, default=ROOT / "out" / "bench-bundles",

@@ -216,15 +216,18 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if not args.out:
         raise UserError("give the bundle folder: topside sim NAME --out DIR")
     with _progress(not args.json) as bar:
-        out = render_bundle(
-            args.name,
-            Path(args.out),
-            camera=args.camera,
-            fps=args.fps,
-            duration_s=args.duration,
-            seed=args.seed,
-            progress=lambda done, total: bar("render", done, total),
-        )
+        try:
+            out = render_bundle(
+                args.name,
+                Path(args.out),
+                camera=args.camera,
+                fps=args.fps,
+                duration_s=args.duration,
+                seed=args.seed,
+                progress=lambda done, total: bar("render", done, total),
+            )
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
     _emit(args, {"bundle": str(out)}, f"bundle written to {out}")
     return 0
 

@@ -68,3 +68,10 @@ def test_a_live_source_in_replay_is_explained(tmp_path):
     r = topside("replay", tmp_path, "--out", tmp_path / "o.csv")
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "camera cam" in r.stderr and "topside worker" in r.stderr
+
+
+def test_a_fixed_lens_that_would_lose_the_pairs_is_refused(tmp_path):
+    r = topside("sim", "c1-p1", "--camera", "thesis", "--out", tmp_path / "b")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1
+    assert "fitted to procedures 5-7 only" in r.stderr and "--camera hd" in r.stderr
+    assert not (tmp_path / "b").exists()

@@ -288,6 +288,11 @@ def render_bundle(
     spec = SCENARIOS[name]
     model = CAMERA_MODELS[camera] if isinstance(camera, str) else camera
     layout = spec.layout
+    if model.K is not None and layout.envelope != "p5-7":
+        raise ValueError(
+            f"the {model.name} camera's fixed lens is fitted to procedures 5-7 only and would "
+            f"lose the pairs of {name}: render it with --camera hd (or half)"
+        )
     motion = spec.motion(speed_mps)
     n_frames = frame_count(motion, fps, duration_s)
     out_dir = Path(out_dir)

@@ -882,6 +882,8 @@ class CameraModel:
 CAMERA_MODELS: dict[str, CameraModel] = {
     "hd": CameraModel("hd", *HD_SIZE_PX, dist=HD_DIST),
     "thesis": CameraModel("thesis", *THESIS_SIZE_PX, K=THESIS_K),
+    # The HD lenses on a 960x540 sensor: four live simulated cameras fit on a 2-core box.
+    "half": CameraModel("half", 960, 540, dist=HD_DIST),
 }
 
 
