@@ -979,7 +979,7 @@ def main(argv: list[str] | None = None) -> int:
 
         names = args.experiments or list(SCENARIOS)
         result["experiments"] = experiments.run(
-            names, "hd", 30.0, args.seed, args.work, os.cpu_count() or 1, emit
+            names, "hd", None, args.seed, args.work, os.cpu_count() or 1, emit
         )
     result["total_seconds"] = time.perf_counter() - started
     emit(f"\ntotal run time {result['total_seconds'] / 60:.1f} min")

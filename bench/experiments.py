@@ -65,6 +65,12 @@ PUBLISHED = {
 }  # fmt: skip
 
 
+def bench_fps(scenario: str) -> float:
+    """30 fps where motion is fast (waves, the swaying set-down: the lag target is in frames at
+    30 fps), 15 fps (the thesis's rate) for the DP moves, to keep the run within the hour."""
+    return 30.0 if SCENARIOS[scenario].procedure in (3, 4, 8) else 15.0
+
+
 def log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
@@ -134,7 +140,13 @@ def run_scenario(scenario: str, camera: str, fps: float, seed: int, work: str) -
     bundle = ensure_bundle(scenario, camera, fps, seed, Path(work))
     render_s = time.perf_counter() - t0
     truth, monitored, n_frames = read_truth(bundle / "truth.csv")
-    out: dict = {"scenario": scenario, "frames": n_frames, "render_s": render_s, "chains": {}}
+    out: dict = {
+        "scenario": scenario,
+        "fps": fps,
+        "frames": n_frames,
+        "render_s": render_s,
+        "chains": {},
+    }
     rows = {}
     for chain, opts in CHAINS.items():
         path = bundle / f"cones-{chain}.csv"
@@ -219,8 +231,8 @@ def format_scenario(r: dict) -> str:
     pub = PUBLISHED.get((spec.configuration, spec.procedure))
     lines = [
         f"== {r['scenario']}: {spec.description}",
-        f"   {r['frames']} frames; errors in mm on the {r['common_frames']} cone-frames both "
-        "measured, monitored cones pooled",
+        f"   {r['frames']} frames at {r['fps']:g} fps; errors in mm on the "
+        f"{r['common_frames']} cone-frames both measured, monitored cones pooled",
         "axis |    ours: MAE    MAX  sigma     mu | thesis method: MAE    MAX  sigma     mu"
         + (" | published MAE    MAX" if pub else ""),
     ]
@@ -250,7 +262,7 @@ def format_scenario(r: dict) -> str:
 
 
 def run(
-    scenarios: list[str], camera: str, fps: float, seed: int, work: Path, jobs: int,
+    scenarios: list[str], camera: str, fps: float | None, seed: int, work: Path, jobs: int,
     emit: Callable[[str], None],
 ) -> list[dict]:  # fmt: skip
     work.mkdir(parents=True, exist_ok=True)
@@ -273,7 +285,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma list of scenarios")
     p.add_argument("--camera", default="hd", help="camera model (default hd 1920x1080)")
-    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument(
+        "--fps", type=float, help="frame rate (default 30 for procedures 3, 4, 8, else 15)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--work", type=Path, default=ROOT / "out" / "bench-bundles",
                    help="where bundles are rendered and kept for reuse")  # fmt: skip

@@ -357,6 +357,12 @@ def cmd_hub(args: argparse.Namespace) -> int:
     )
 
 
+def cmd_worker(args: argparse.Namespace) -> int:
+    from worker.run import main as worker_main
+
+    return worker_main(args)
+
+
 def cmd_marker_size(args: argparse.Namespace) -> int:
     from worker.geometry import marker_size_px
 
@@ -541,6 +547,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration", type=_positive, default=8.0, help="seconds to render (default 8)"
     )
     demo.add_argument("--out", type=Path, help="working folder (default: a new temporary one)")
+
+    from worker.run import add_arguments as worker_arguments
+
+    wk = add(
+        "worker",
+        cmd_worker,
+        "measure one camera live and publish over ZeroMQ",
+        "One process per camera (systemd: topside-worker@CAMERA.service): opens the camera's "
+        "source (/dev/videoN or usb:N, an HDMI capture device, file:PATH, rtsp://, rtmp://, "
+        "http(s)://, sim://SCENARIO), timestamps every frame at capture, measures every pair it "
+        "sees and publishes the measurements and a 1 Hz heartbeat (docs/protocol.md). A source "
+        "that fails is retried with back-off; the worker itself keeps running.",
+    )
+    worker_arguments(wk)
 
     hub = add(
         "hub",

@@ -143,7 +143,8 @@ def test_procedure_8_sets_down_with_sway_and_rigid_yaw(tmp_path):
     assert 0.2 < np.abs(yaw).max() <= 0.3 + 1e-9
     assert 0.15 < np.abs(truth[:, :2]).max() <= 0.25 + 1e-9
 
-    out = render_bundle("c1-p8", tmp_path / "b", camera="thesis", fps=1.0)
+    small = scaled_hd(320, 180)  # the truth is what is tested here, not the images
+    out = render_bundle("c1-p8", tmp_path / "b", camera=small, fps=1.0)
     with (out / "truth.csv").open() as f:
         rows = list(csv.DictReader(f))
     cones = {c.name: np.array([c.x_m, c.y_m, 0.0]) for c in spec.layout.cones}
