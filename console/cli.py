@@ -6,7 +6,6 @@ import argparse
 import json
 import sqlite3
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -286,37 +285,24 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """Render a short scene, replay it, print its accuracy table."""
-    from console.evaluate import evaluate_cones, format_cones_table
-    from console.replay import replay
-    from worker.sim.bundle import render_bundle
+    from console.demo import format_summary, run_demo
 
-    with tempfile.TemporaryDirectory(prefix="topside-demo-") as scratch:
-        work = Path(args.out) if args.out else Path(scratch)
-        quiet = args.json
-        if not quiet:
-            print(f"demo: working folder {work}")
-            print(f"demo: rendering {args.duration:g} s of {args.scenario} ({args.camera} cameras)")
-        with _progress(not quiet) as bar:
-            bundle = render_bundle(
-                args.scenario,
-                work / "bundle",
-                camera=args.camera,
-                duration_s=args.duration,
-                progress=lambda d, t: bar("render", d, t),
-            )
-            if not quiet:
-                print("demo: replaying every camera's video through the measurement path")
-                print("demo: then fusing, filtering and tracking the cones")
-            cones = work / "cones.csv"
-            replay(bundle, cones, progress=bar, cones={})
-        ev = evaluate_cones(cones, bundle / "truth.csv", bundle / "visibility.csv")
-        if not quiet:
-            print("demo: required: errors below 0.150 m (thesis Table 2.1)")
-            print("demo: the thesis measured MAE 0.034 m (configuration 2), 0.048 m (config. 1)")
-            if not args.out:
-                print("demo: the bundle is deleted afterwards; keep it with --out DIR")
-        _emit(args, ev.to_json(), format_cones_table(ev))
+    if args.scenario not in SCENARIOS:
+        raise UserError(f"unknown scenario '{args.scenario}': see `topside sim list`")
+    if args.headless and args.seconds is None:
+        raise UserError("--headless needs --seconds N (there is no Ctrl-C without a terminal)")
+    try:
+        summary = run_demo(
+            args.scenario,
+            args.camera,
+            args.fps,
+            seconds=args.seconds,
+            headless=args.headless or args.json,
+            keep=args.out,
+        )
+    except RuntimeError as exc:
+        raise UserError(str(exc)) from None
+    _emit(args, summary, format_summary(summary))
     return 0
 
 
@@ -532,21 +518,31 @@ def build_parser() -> argparse.ArgumentParser:
     demo = add(
         "demo",
         cmd_demo,
-        "render a short simulated scene, replay it, print its accuracy",
-        "The main job for now: render a short simulated scenario, replay it through the "
-        "measurement path and print the accuracy table.",
+        "the live pipeline on this box: simulated cameras, hub and a live view",
+        "The main job: writes a site whose cameras are the simulator's, starts the hub and one "
+        "worker process per camera, and shows the cones, cameras and session live until Ctrl-C "
+        "(or --seconds). Every process it started is stopped on the way out. --headless runs "
+        "without a terminal and prints a summary.",
     )
-    demo.add_argument("--scenario", default="c2-p5", help="scenario (default c2-p5)")
+    demo.add_argument(
+        "--scenario", default="c2-p8", help="scenario (default c2-p8: configuration 2, set-down)"
+    )
     demo.add_argument(
         "--camera",
         choices=tuple(CAMERA_MODELS),
-        default="thesis",
-        help="camera model: the thesis 936x594 camera (default) or 1920x1080",
+        default="half",
+        help="camera model (default half: the HD lenses at 960x540, four fit on two cores)",
     )
     demo.add_argument(
-        "--duration", type=_positive, default=8.0, help="seconds to render (default 8)"
+        "--fps", type=_positive, default=15.0, help="frame rate of every camera (default 15)"
     )
-    demo.add_argument("--out", type=Path, help="working folder (default: a new temporary one)")
+    demo.add_argument("--seconds", type=_positive, help="stop after this long")
+    demo.add_argument(
+        "--headless", action="store_true", help="no live view; print a summary at the end"
+    )
+    demo.add_argument(
+        "--out", type=Path, help="keep the site, store and logs here (default: a temporary folder)"
+    )
 
     from worker.run import add_arguments as worker_arguments
 

@@ -244,6 +244,7 @@ class _ConeTrack:
     last_cov_m2: np.ndarray | None = None
     strikes: int = 0
     velocity_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    agreed_s: dict[str, float] = field(default_factory=dict)  # camera -> its last value used
 
 
 class ConeTracker:
@@ -324,13 +325,23 @@ class ConeTracker:
         else:
             c = combine(xs, Cs, predicted, self.gate_chi2)
         value, cov = self._filter(track, t_s, c.offset_m, c.cov_m2, predicted)
+        for i in c.used:
+            track.agreed_s[ms[i].camera] = ms[i].t_s
+        for i in c.rejected:
+            track.agreed_s.pop(ms[i].camera, None)
+        quality = c.quality
+        if quality == "single":
+            # Live cameras do not capture together: a cone whose other camera gave a value
+            # that was used a moment ago is still watched by both.
+            recent = [k for k, t in track.agreed_s.items() if t_s - t <= self.stale_s]
+            quality = "fused" if len(recent) >= 2 else "single"
         return ConeState(
             t_s=t_s,
             frame=frame,
             cone=track.cone.name,
             offset_m=value,
             cov_m2=cov,
-            quality=c.quality,
+            quality=quality,
             s_m=track.cone.s_m,
             cameras=tuple(sorted(ms[i].camera for i in c.used)),
             rejected=tuple(sorted(ms[i].camera for i in c.rejected)),

@@ -307,3 +307,21 @@ def test_a_target_off_the_cone_axis_is_corrected_for_the_heading():
             assert states["A"].heading_deg == pytest.approx(yaw, abs=0.01)
     assert errors["plain"] > 0.005  # the swing of the targets, uncorrected
     assert errors["levered"] < 0.0015, errors
+
+
+def test_cameras_that_do_not_capture_together_still_count_as_two():
+    """Live cameras are not synchronised: their frames fall in different epochs. A cone with
+    both cameras giving values is fused; when one stops for longer than 0.5 s it is single."""
+    rng = np.random.default_rng(13)
+    tracker = ConeTracker(site())
+    qualities = []
+    for f in range(60):
+        t = f / 60  # a1 on even ticks, a2 on odd ones
+        cam, yaw = (("a1", -45.0), ("a2", 45.0))[f % 2]
+        if f >= 30 and cam == "a2":
+            continue  # a2 goes dark
+        (s,) = [s for s in tracker.step([measure(rng, np.zeros(3), cam, yaw, "A", t, f)])
+                if s.cone == "A"]  # fmt: skip
+        qualities.append((f, s.quality))
+    assert all(q == "fused" for f, q in qualities if 1 <= f < 30)
+    assert all(q == "single" for f, q in qualities if f > 30 + 0.5 * 60 + 1)

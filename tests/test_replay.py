@@ -127,15 +127,3 @@ def test_missing_calibration_file_names_it(bundle, tmp_path):
     r = topside("replay", other, "--out", tmp_path / "o.csv")
     assert r.returncode == 2
     assert "calibration: no file" in r.stderr and "stern-a.json" in r.stderr
-
-
-def test_demo_prints_the_accuracy_table_and_cleans_up(tmp_path):
-    r = topside("demo", "--duration", "0.3", cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    lines = r.stdout.strip().splitlines()
-    assert lines[-1].startswith("overall MAE=") and "avail=100.0%" in lines[-1]
-    assert max(len(line) for line in lines) <= 80
-    scratch = Path(lines[0].removeprefix("demo: working folder "))
-    assert not scratch.exists()
-    data = json.loads(topside("demo", "--duration", "0.3", "--json", cwd=tmp_path).stdout)
-    assert data["overall"]["mae_m"] < 0.05

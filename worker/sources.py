@@ -111,7 +111,12 @@ class SourceSpec:
     options: dict[str, str] = field(default_factory=dict)
 
 
-_OPTIONS = {"device": (), "file": ("rate", "loop"), "stream": (), "sim": ("model", "fps", "seed")}
+_OPTIONS = {
+    "device": (),
+    "file": ("rate", "loop"),
+    "stream": (),
+    "sim": ("model", "fps", "seed", "epoch"),
+}
 
 
 def parse_source(uri: str) -> SourceSpec:
@@ -376,8 +381,19 @@ class SimSource:
         )
 
     def read(self) -> tuple[float, np.ndarray | None]:
+        """The next frame: with ?epoch=UNIX_S every worker of a scene shares one clock (the
+        scene's t = 0 at that wall time), so their cameras capture the same instants."""
         assert self.renderer is not None
-        now = time.monotonic() - self.epoch_s
+        shared = self.options.get("epoch")
+        if shared is not None:
+            try:
+                epoch_wall_s = float(shared)
+            except ValueError:
+                where = f"sim://{self.scenario}"
+                raise SourceError(f"{where}: epoch must be a number", permanent=True) from None
+            now = time.time() - epoch_wall_s
+        else:
+            now = time.monotonic() - self.epoch_s
         tick = math.floor(now * self.fps)
         if tick <= self.tick:  # wait for the next frame time
             tick = self.tick + 1
@@ -385,7 +401,7 @@ class SimSource:
         elif self.tick >= 0:
             self.skipped += tick - self.tick - 1
         self.tick = tick
-        t_s = time.time()
+        t_s = epoch_wall_s + tick / self.fps if shared is not None else time.time()
         scene_s = (tick / self.fps) % self.duration_s if self.duration_s > 0 else tick / self.fps
         return t_s, self.renderer.render(scene_s)
 
