@@ -3,9 +3,10 @@ replayed twice on the same frames and scored as tracked cones.
 
   ours    joint pair solve, corners from fitted edges, fusion by information with rejection,
           constant-velocity Kalman filter (`topside replay --cones`)
-  thesis  per-marker IPPE pose, ArUco SUBPIX corners, in-plane axes combined (eq. 5.8),
-          10-sample running average (`--method marker --corners subpix --fusion axes
-          --filter average`)
+  thesis  per-marker IPPE pose with no memory (the lower-error solution as it comes, like the
+          thesis's estimatePoseSingleMarkers), ArUco SUBPIX corners, in-plane axes combined
+          (eq. 5.8), 10-sample running average (`--method thesis --corners subpix --fusion
+          axes --filter average`)
 
 Errors are pooled over the monitored cones per vessel axis (thesis eqs 5.3-5.6) on the frames
 both methods measured, with the thesis's published figures (Tables 5.3-5.5) alongside, then
@@ -41,7 +42,7 @@ from worker.sim.scenarios import SCENARIOS  # noqa: E402
 CHAINS = {
     "ours": {"method": "joint", "corners": "edges", "cones": {}},
     "thesis": {
-        "method": "marker",
+        "method": "thesis",
         "corners": "subpix",
         "cones": {"filter": "average", "fusion": "axes"},
     },
@@ -267,6 +268,11 @@ def run(
 ) -> list[dict]:  # fmt: skip
     work.mkdir(parents=True, exist_ok=True)
     results = []
+
+    def cost(name: str) -> float:  # longest first, so the pool ends together
+        return SCENARIOS[name].motion().duration_s * (fps or bench_fps(name))
+
+    scenarios = sorted(scenarios, key=cost, reverse=True)
     with ProcessPoolExecutor(max_workers=jobs) as pool:
         futures = [pool.submit(run_scenario, s, camera, fps, seed, str(work)) for s in scenarios]
         for f in futures:

@@ -471,7 +471,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--method",
         choices=METHODS,
         default="joint",
-        help="joint: both markers solved as parallel planes (default); marker: the thesis method",
+        help="joint: both markers solved as parallel planes (default); marker: each marker "
+        "alone, ambiguity resolved with priors; thesis: each marker alone, no memory, as the "
+        "thesis did (for comparison)",
     )
     rep.add_argument(
         "--camera", action="append", metavar="ID", help="only this camera (repeatable)"

@@ -23,7 +23,10 @@ from worker.geometry import (
 from worker.pose import MarkerPose, solve_pair_joint, solve_pair_separate, solve_target
 from worker.targets import pair_target_corners_m
 
-METHODS = ("joint", "marker")
+# joint: both targets solved as parallel planes; marker: each target alone, its IPPE ambiguity
+# resolved with priors; thesis: each marker alone with no memory, the lower-error IPPE solution
+# taken as it comes (as the thesis's estimatePoseSingleMarkers did), for comparison only.
+METHODS = ("joint", "marker", "thesis")
 CORNERS = ("edges", "subpix")
 # A confident normal is trusted as the prior for this many frames.
 PRIOR_FRAMES = 30
@@ -142,6 +145,8 @@ class CameraMeasurer:
         prior = self._prior_normal(target_id, frame)
         if prior is None and partner is not None and partner.reason == "clear":
             prior = partner.pose.normal
+        if self.method == "thesis":
+            prior = None
         if corners_m is None:
             objects = [marker_object_points(size_m)]
         else:
@@ -149,7 +154,7 @@ class CameraMeasurer:
         pose = solve_target(
             target_id, [d.corners_px for d in dets], objects, size_m, K, dist, prior, markers_total
         )
-        if pose.reason == "clear":  # a choice made by the prior must not renew the prior
+        if pose.reason == "clear" and self.method != "thesis":  # a prior never renews itself
             self._prior[target_id] = (frame, pose.pose.normal)
         return pose
 
