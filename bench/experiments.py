@@ -274,7 +274,10 @@ def run(
 
     scenarios = sorted(scenarios, key=cost, reverse=True)
     with ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(run_scenario, s, camera, fps, seed, str(work)) for s in scenarios]
+        futures = [
+            pool.submit(run_scenario, s, camera, fps or bench_fps(s), seed, str(work))
+            for s in scenarios
+        ]
         for f in futures:
             r = f.result()
             results.append(r)
