@@ -139,19 +139,23 @@ def words(dx: float, dy: float) -> str:
 
 
 def render(state: LiveState, now: float, width: int = 80) -> str:
-    """The plain live text view (until the console): cones, cameras, session."""
+    """The plain live text view (until the console): cones, cameras, session; 80 columns."""
     lines = [f"topside demo  {time.strftime('%H:%M:%S', time.localtime(now))}  (Ctrl-C stops)"]
-    lines.append("cone  state     dx m    dy m    dz m  clear m  heading  in words")
+    heading = None
     for name in sorted(state.cones):
         c = state.cones[name]
         age = now - state.received_s.get(f"cone.{name}", 0.0)
         dx, dy, dz = c["offset_m"]
-        quality = "STALE" if age > STALE_S else c["quality"]
-        heading = "" if c.get("heading_deg") is None else f"{c['heading_deg']:+7.2f}"
+        quality = "STALE" if age > STALE_S else c["quality"].upper()
+        if c.get("heading_deg") is not None:
+            heading = c["heading_deg"]
         lines.append(
-            f"{name:<5} {quality:<8}{dx:+8.3f}{dy:+8.3f}{dz:+8.3f}{c['clearance_m']:+9.3f}"
-            f"  {heading:>7}  {words(dx, dy)}"[:width]
+            f"cone {name}  {quality:<8} dx {dx:+.3f}  dy {dy:+.3f}  dz {dz:+.3f} m"
+            f"   clearance {c['clearance_m']:+.2f} m"[:width]
         )
+        lines.append(f"        {words(dx, dy)}"[:width])
+    if heading is not None:
+        lines.append(f"heading {heading:+.2f} deg")
     lines.append("camera      state        fps  p99 ms  markers  last error")
     for name in sorted(state.health):
         h = state.health[name]
@@ -168,8 +172,8 @@ def render(state: LiveState, now: float, width: int = 80) -> str:
     s = state.session
     if s:
         lines.append(
-            f"session {s['session']}: recording, {s['rows_written']} rows written, "
-            f"store {s['store_bytes'] / 1e6:.1f} MB, {s['decode_errors']} bad messages"
+            f"session {s['session']}: recording, {s['rows_written']} rows, "
+            f"store {s['store_bytes'] / 1e6:.1f} MB, {s['decode_errors']} bad messages"[:width]
         )
     return "\n".join(lines)
 

@@ -55,8 +55,21 @@ def live_site(bundle: Path, folder: Path) -> Path:
     return path
 
 
-def spawn(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([*TOPSIDE, *args], stderr=subprocess.PIPE, text=True)
+@pytest.fixture
+def spawn():
+    """Starts `topside ...` processes; whatever happens, none outlives the test."""
+    started: list[subprocess.Popen] = []
+
+    def start(*args: str) -> subprocess.Popen:
+        p = subprocess.Popen([*TOPSIDE, *args], stderr=subprocess.PIPE, text=True)
+        started.append(p)
+        return p
+
+    yield start
+    for p in started:
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
 
 
 def wait_rows(store: Path, table: str, n: int, timeout_s: float = 30.0) -> int:
@@ -79,7 +92,7 @@ def stop(p: subprocess.Popen) -> int:
     return p.wait(10)
 
 
-def test_workers_to_hub_to_store_with_replay_values_and_a_killed_worker(bundle, tmp_path):
+def test_workers_to_hub_to_store_with_replay_values_and_a_killed_worker(bundle, tmp_path, spawn):
     site_path = live_site(bundle, tmp_path)
     site = parse_site(site_path)
     store = tmp_path / "store.sqlite"
