@@ -107,3 +107,28 @@ def test_a_prior_expires_and_is_not_renewed_by_its_own_choices():
     reasons = [measurer._solve(det, 0.6, frame, None).reason for frame in range(1, 61)]
     assert set(reasons[:PRIOR_FRAMES]) == {"prior"}
     assert "prior" not in reasons[PRIOR_FRAMES:]
+
+
+def test_tracking_gives_the_offsets_of_whole_frame_detection(tmp_path):
+    """A live worker's tracker (crops round the last corners) measures what replay measures."""
+    from worker.sim.bundle import build_renderer, bundle_site, calibration_for
+    from worker.sim.scenarios import CAMERA_MODELS, SCENARIOS
+
+    spec = SCENARIOS["c2-p5"]
+    layout, model = spec.layout, CAMERA_MODELS["half"]
+    site = bundle_site(layout, "t", tmp_path / "site.toml")
+    cam = layout.cameras[0]
+    renderer = build_renderer(layout, cam, spec.motion(), model, 0)
+    calib = calibration_for(model, cam)
+    plain = CameraMeasurer(site, site.camera(cam.id), calib)
+    tracked = CameraMeasurer(site, site.camera(cam.id), calib, tracking=True)
+    worst, n = 0.0, 0
+    for f in range(40):
+        image = renderer.render(f * 0.4)  # the topside moves 0.2 m between frames at speed
+        a, b = plain.measure(image, f * 0.4, f), tracked.measure(image, f * 0.4, f)
+        assert [p.pair for p in a.pairs] == [p.pair for p in b.pairs]
+        for pa, pb in zip(a.pairs, b.pairs, strict=True):
+            worst = max(worst, float(np.abs(pa.offset_m - pb.offset_m).max()))
+            n += 1
+    assert n == 40
+    assert worst < 1e-4

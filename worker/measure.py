@@ -22,6 +22,7 @@ from worker.geometry import (
 )
 from worker.pose import MarkerPose, solve_pair_joint, solve_pair_separate, solve_target
 from worker.targets import pair_target_corners_m
+from worker.track import TrackingDetector
 
 # joint: both targets solved as parallel planes; marker: each target alone, its IPPE ambiguity
 # resolved with priors; thesis: each marker alone with no memory, the lower-error IPPE solution
@@ -96,6 +97,7 @@ class CameraMeasurer:
         calibration: Calibration,
         method: str = "joint",
         corners: str = "edges",
+        tracking: bool = False,
     ):
         if method not in METHODS:
             raise ValueError(f"unknown method '{method}' (methods: {', '.join(METHODS)})")
@@ -114,6 +116,9 @@ class CameraMeasurer:
         self.singles = [site.single(s) for s in camera.singles]
         self.expected_ids = {m for p in self.pairs for m in p.marker_ids}
         self.expected_ids |= {s.marker for s in self.singles}
+        # Live workers track each marker in a crop round its last place (worker/track.py) and
+        # find new ones in cheap whole-frame scans; replay detects on the whole frame.
+        self.tracker = TrackingDetector(self.detector, self.expected_ids) if tracking else None
         self.site_ids = {m for p in site.pairs for m in p.marker_ids}
         self.site_ids |= {s.marker for s in site.singles}  # every id the site knows
         self.foreign_ids = self.site_ids - self.expected_ids  # other cameras' markers
@@ -162,7 +167,7 @@ class CameraMeasurer:
         where = f"camera {self.camera.id} frame {frame}"
         gray = to_gray(image, where=where)
         self.calibration.check_frame(gray, where=where)
-        detections = detect(self.detector, gray)
+        detections = self.tracker.detect(gray) if self.tracker else detect(self.detector, gray)
         if self.corners == "edges":
             K, dist = self.calibration.K, self.calibration.dist
             detections = [

@@ -66,6 +66,7 @@ class WorkerConfig:
     loop: bool = False
     method: str = "joint"
     corners: str = "edges"
+    track: bool = False
 
 
 def load_config(args: argparse.Namespace) -> WorkerConfig:
@@ -105,6 +106,7 @@ def load_config(args: argparse.Namespace) -> WorkerConfig:
         loop=args.loop,
         method=args.method,
         corners=args.corners,
+        track=args.track,
     )
 
 
@@ -279,7 +281,9 @@ class Worker:
 
     def _new_measurer(self) -> CameraMeasurer:
         c = self.config
-        return CameraMeasurer(c.site, c.camera, c.calibration, c.method, c.corners)
+        return CameraMeasurer(
+            c.site, c.camera, c.calibration, c.method, c.corners, tracking=c.track
+        )
 
     def _open_socket(self, ctx: zmq.Context) -> zmq.Socket:
         c = self.config
@@ -496,6 +500,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loop", action="store_true", help="start a video file over at its end")
     parser.add_argument("--method", choices=METHODS, default="joint", help="pose method")
     parser.add_argument("--corners", choices=CORNERS, default="edges", help="corner method")
+    parser.add_argument(
+        "--track",
+        action="store_true",
+        help="find each marker in a crop round its last place and new ones in cheap scans "
+        "(faster on large frames; unknown ids seen up to 51 frames later)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
