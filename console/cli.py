@@ -22,7 +22,7 @@ from worker.sim.scenarios import CAMERA_MODELS, SCENARIOS
 from worker.sources import SourceError
 
 EPILOG = f"""
-The store: the commands that read or write it (site import, calibrate) take --db PATH, else
+The store: the commands that read or write it (site import, calibrate, hub) take --db PATH, else
 ${DB_ENV}, else ./{DEFAULT_DB}. Commands that print figures take --json for scripts.
 Vessel axes throughout: x to port, y astern, z up; offsets in metres.
 """

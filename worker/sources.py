@@ -179,15 +179,44 @@ class LiveSource(Protocol):
     def close(self) -> None: ...
 
 
-class DeviceSource:
-    """A V4L2 device: a USB camera or an HDMI capture card."""
+class _Capture:
+    """A live cv2.VideoCapture: each read is the newest frame, stamped on arrival."""
 
     keep_newest = True
+    cap: cv2.VideoCapture | None = None
+    lost = "no frame"  # what a failed read means, for the one-line error
+
+    @property
+    def where(self) -> str:
+        raise NotImplementedError
+
+    def read(self) -> tuple[float, np.ndarray | None]:
+        assert self.cap is not None
+        ok, image = self.cap.read()
+        t_s = time.time()
+        if not ok:
+            raise SourceError(f"{self.where}: {self.lost}")
+        return t_s, image
+
+    def close(self) -> None:
+        if self.cap is not None:
+            self.cap.release()
+            self.cap = None
+
+
+class DeviceSource(_Capture):
+    """A V4L2 device: a USB camera or an HDMI capture card."""
+
+    lost = "no frame from the device (unplugged?)"
 
     def __init__(self, target: str, size_px: tuple[int, int]):
         self.target = target
         self.size_px = size_px
-        self.cap: cv2.VideoCapture | None = None
+        self.cap = None
+
+    @property
+    def where(self) -> str:
+        return self.target
 
     def open(self) -> None:
         where = self.target if not self.target.isdigit() else f"usb:{self.target}"
@@ -210,28 +239,19 @@ class DeviceSource:
         cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # the newest frame, not a queue of old ones
         self.cap = cap
 
-    def read(self) -> tuple[float, np.ndarray | None]:
-        assert self.cap is not None
-        ok, image = self.cap.read()
-        t_s = time.time()
-        if not ok:
-            raise SourceError(f"{self.target}: no frame from the device (unplugged?)")
-        return t_s, image
 
-    def close(self) -> None:
-        if self.cap is not None:
-            self.cap.release()
-            self.cap = None
-
-
-class StreamSource:
+class StreamSource(_Capture):
     """An RTSP, RTMP or HTTP stream through FFmpeg, with open and read timeouts."""
 
-    keep_newest = True
+    lost = "the stream broke off or sent no decodable frame"
 
     def __init__(self, url: str):
         self.url = url
-        self.cap: cv2.VideoCapture | None = None
+        self.cap = None
+
+    @property
+    def where(self) -> str:
+        return self.url
 
     def open(self) -> None:
         params = [
@@ -248,19 +268,6 @@ class StreamSource:
                 "and that the sender is on)"
             )
         self.cap = cap
-
-    def read(self) -> tuple[float, np.ndarray | None]:
-        assert self.cap is not None
-        ok, image = self.cap.read()
-        t_s = time.time()
-        if not ok:
-            raise SourceError(f"{self.url}: the stream broke off or sent no decodable frame")
-        return t_s, image
-
-    def close(self) -> None:
-        if self.cap is not None:
-            self.cap.release()
-            self.cap = None
 
 
 class VideoFileSource:
