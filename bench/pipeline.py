@@ -1,0 +1,300 @@
+"""Figures of the live pipeline on this box, with real processes and sockets on 127.0.0.1:
+
+  ingest   a hub fed pre-encoded measurements of 8 cameras at N times their live rate
+           (30 Hz): messages sent, rows recorded, how far behind the hub ended, its CPU
+  latency  simulated workers at 30 fps, their hub and a subscriber: capture to the fused
+           cone offset at the subscriber, p50 / p99; each worker's rate
+  memory   the same pipeline for --minutes: resident memory of the hub and of each worker,
+           first minute against last
+
+Prints figures, asserts nothing. `.venv/bin/python bench/pipeline.py --sections ingest,latency`
+(about 2 minutes); `--sections memory --minutes 30` for the soak.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import sqlite_utils
+import zmq
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from console.demo import free_port, write_live_site  # noqa: E402
+from db.site import parse_site  # noqa: E402
+from worker import protocol  # noqa: E402
+
+TOPSIDE = [sys.executable, "-m", "console.cli"]
+SECTIONS = ("ingest", "latency", "memory")
+LIVE_HZ = 30.0
+CAMERAS = 8
+
+
+def log(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return math.nan
+
+
+def cpu_s(pid: int) -> float:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except OSError:
+        return math.nan
+
+
+def ingest_site(folder: Path, ports: list[int]) -> Path:
+    lines = ['[site]\nname = "ingest bench"\n']
+    for cone, x, y in (("A", 15, -12), ("B", -15, -12), ("C", 15, 12), ("D", -15, 12)):
+        lines.append(
+            f'[[cone]]\nname = "{cone}"\nx_m = {x}.0\ny_m = {y}.0\nz_m = 0.0\n'
+            "d_max_m = 1.2\nd_min_m = 0.4\ns_m = 1.0\n"
+        )
+    for k, port in enumerate(ports):
+        cone = "ABCD"[k // 2]
+        lines.append(
+            f'[[pair]]\nid = "p{k}"\ncone = "{cone}"\njacket_marker = {10 + 2 * k}\n'
+            f"topside_marker = {11 + 2 * k}\nmarker_size_m = 1.0\nh_m = 2.5\n"
+        )
+        yaw = -45.0 if k % 2 == 0 else 45.0
+        lines.append(
+            f'[[camera]]\nid = "cam{k}"\nsource = "file:cam{k}.avi"\ncalibration = "c.json"\n'
+            f'pairs = ["p{k}"]\nyaw_deg = {yaw}\naxes = ["x", "y", "z"]\n'
+            f'endpoint = "tcp://127.0.0.1:{port}"\n'
+        )
+    path = folder / "site.toml"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def run_ingest(factor: float, seconds: float) -> dict:
+    """A hub subscribed to 8 publishers sending factor x 30 Hz each."""
+    with tempfile.TemporaryDirectory(prefix="topside-ingest-") as tmp:
+        folder = Path(tmp)
+        ports = [free_port() for _ in range(CAMERAS)]
+        site = ingest_site(folder, ports)
+        store = folder / "store.sqlite"
+        ctx = zmq.Context.instance()
+        pubs = []
+        for port in ports:
+            s = ctx.socket(zmq.PUB)
+            s.setsockopt(zmq.SNDHWM, 0)
+            s.bind(f"tcp://127.0.0.1:{port}")
+            pubs.append(s)
+        publish = f"tcp://127.0.0.1:{free_port()}"
+        hub = subprocess.Popen(
+            [*TOPSIDE, "hub", "--site", str(site), "--db", str(store), "--publish", publish],
+            stderr=subprocess.DEVNULL,
+        )
+        time.sleep(2.0)
+        cov = (np.eye(3) * 1e-6).reshape(9).tolist()
+        rate_hz = LIVE_HZ * factor
+        sent = 0
+        cpu0 = cpu_s(hub.pid)
+        t0 = time.time()
+        k = 0
+        while time.time() - t0 < seconds:
+            t = t0 + k / rate_hz
+            for i, s in enumerate(pubs):
+                body = {
+                    "camera": f"cam{i}",
+                    "seq": k,
+                    "frame": k,
+                    "t_s": t,
+                    "pairs": [
+                        {
+                            "pair": f"p{i}",
+                            "cone": "ABCD"[i // 2],
+                            "offset_m": [0.1, 0.2, 1.5],
+                            "cov_m2": cov,
+                            "reproj_px": 0.1,
+                            "jacket_px": 80.0,
+                            "topside_px": 80.0,
+                            "solution": "bench",
+                            "method": "joint",
+                        }
+                    ],
+                }
+                s.send_multipart(protocol.encode("meas", f"cam{i}", body))
+                sent += 1
+            k += 1
+            delay = t0 + k / rate_hz - time.time()
+            if delay > 0:
+                time.sleep(delay)
+        send_s = time.time() - t0
+        deadline = time.time() + 30
+        rows = 0
+        while time.time() < deadline:
+            try:
+                rows = sqlite_utils.Database(store)["pair_measurements"].count
+            except Exception:
+                rows = 0
+            if rows >= sent:
+                break
+            time.sleep(0.2)
+        behind_s = time.time() - t0 - send_s
+        hub_cpu = cpu_s(hub.pid) - cpu0
+        hub.send_signal(signal.SIGTERM)
+        hub.wait(20)
+        for s in pubs:
+            s.close(0)
+        return {
+            "factor": factor,
+            "messages_per_s": sent / send_s,
+            "sent": sent,
+            "recorded": rows,
+            "caught_up_after_s": behind_s,
+            "hub_cpu_pct": 100 * hub_cpu / (send_s + behind_s),
+        }
+
+
+def start_pipeline(folder: Path, scenario: str, model: str, fps: float):
+    site_path = write_live_site(scenario, model, fps, folder)
+    site = parse_site(site_path)
+    store = folder / "store.sqlite"
+    publish = f"tcp://127.0.0.1:{free_port()}"
+    procs = {
+        "hub": subprocess.Popen(
+            [*TOPSIDE, "hub", "--site", str(site_path), "--db", str(store), "--publish", publish],
+            stderr=subprocess.DEVNULL,
+        )
+    }
+    for cam in site.cameras:
+        procs[cam.id] = subprocess.Popen(
+            [*TOPSIDE, "worker", "--camera", cam.id, "--site", str(site_path)],
+            stderr=subprocess.DEVNULL,
+        )
+    return procs, publish
+
+
+def stop_all(procs: dict[str, subprocess.Popen]) -> None:
+    for p in procs.values():
+        p.send_signal(signal.SIGTERM)
+    for p in procs.values():
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
+    with tempfile.TemporaryDirectory(prefix="topside-latency-") as tmp:
+        procs, publish = start_pipeline(Path(tmp), scenario, model, fps)
+        sub = zmq.Context.instance().socket(zmq.SUB)
+        sub.connect(publish)
+        for prefix in (b"cone.", b"health."):
+            sub.setsockopt(zmq.SUBSCRIBE, prefix)
+        time.sleep(8.0)  # workers up, renderers warm
+        lat, health = [], {}
+        t0 = time.time()
+        while time.time() - t0 < seconds:
+            if not sub.poll(100):
+                continue
+            msg = protocol.decode(sub.recv_multipart())
+            now = time.time()
+            if msg.kind == "cone" and msg.body["quality"] != "derived":
+                lat.append(now - msg.body["t_s"])
+            elif msg.kind == "health":
+                health[msg.name] = msg.body
+        sub.close(0)
+        stop_all(procs)
+    a = np.array(lat) * 1000
+    return {
+        "scenario": scenario,
+        "model": model,
+        "fps": fps,
+        "samples": len(a),
+        "latency_ms_p50": float(np.percentile(a, 50)) if a.size else math.nan,
+        "latency_ms_p99": float(np.percentile(a, 99)) if a.size else math.nan,
+        "worker_fps": {k: v.get("fps") for k, v in health.items()},
+        "dropped": {k: v.get("dropped") for k, v in health.items()},
+    }
+
+
+def run_memory(scenario: str, model: str, fps: float, minutes: float) -> dict:
+    with tempfile.TemporaryDirectory(prefix="topside-soak-") as tmp:
+        procs, _ = start_pipeline(Path(tmp), scenario, model, fps)
+        samples: dict[str, list[tuple[float, float]]] = {k: [] for k in procs}
+        t0 = time.time()
+        while time.time() - t0 < minutes * 60:
+            time.sleep(10)
+            for name, p in procs.items():
+                samples[name].append((time.time() - t0, rss_mb(p.pid)))
+            log(f"[memory] {(time.time() - t0) / 60:.1f} min: hub {samples['hub'][-1][1]:.0f} MB")
+        stop_all(procs)
+    out = {}
+    for name, s in samples.items():
+        first = [m for t, m in s if t <= 60 + 10] or [s[0][1]]
+        last = [m for t, m in s if t >= s[-1][0] - 60] or [s[-1][1]]
+        out[name] = {
+            "first_min_mb": float(np.mean(first)),
+            "last_min_mb": float(np.mean(last)),
+            "growth_pct": 100 * (np.mean(last) / np.mean(first) - 1),
+        }
+    return {"minutes": minutes, "processes": out}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--sections", default="ingest,latency")
+    p.add_argument("--factor", type=float, default=10.0, help="ingest load, times live")
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--scenario", default="c2-p8")
+    p.add_argument("--model", default="half")
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--minutes", type=float, default=30.0)
+    p.add_argument("--json-file", type=Path)
+    args = p.parse_args(argv)
+    result = {}
+    sections = args.sections.split(",")
+    if "ingest" in sections:
+        log(f"[ingest] 8 cameras at {args.factor:g} x {LIVE_HZ:g} Hz for {args.seconds:g} s")
+        r = result["ingest"] = run_ingest(args.factor, args.seconds)
+        print(
+            f"ingest: {r['messages_per_s']:.0f} messages/s ({r['factor']:g}x the live load of 8 "
+            f"cameras at 30 Hz), {r['recorded']} of {r['sent']} recorded, caught up "
+            f"{r['caught_up_after_s']:.2f} s after the last, hub CPU {r['hub_cpu_pct']:.0f} %"
+        )
+    if "latency" in sections:
+        log(f"[latency] {args.scenario}, {args.model} at {args.fps:g} fps, {args.seconds:g} s")
+        r = result["latency"] = run_latency(args.scenario, args.model, args.fps, args.seconds)
+        print(
+            f"latency capture -> fused cone at a subscriber: p50 {r['latency_ms_p50']:.1f} ms, "
+            f"p99 {r['latency_ms_p99']:.1f} ms over {r['samples']} cone states; worker fps "
+            + ", ".join(f"{k} {v}" for k, v in sorted(r["worker_fps"].items()))
+        )
+    if "memory" in sections:
+        r = result["memory"] = run_memory(args.scenario, args.model, args.fps, args.minutes)
+        for name, m in sorted(r["processes"].items()):
+            print(
+                f"memory {name}: {m['first_min_mb']:.1f} MB in the first minute, "
+                f"{m['last_min_mb']:.1f} MB in the last ({m['growth_pct']:+.1f} %)"
+            )
+    if args.json_file:
+        args.json_file.write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
