@@ -42,6 +42,7 @@ JUMP_STRIKES = 3  # consecutive rejected epochs after which the filter believes 
 # Thesis fusion (eq. 5.8): each camera's in-plane axis and z count alike, its depth not at all.
 AXES_SIGMA_M = 0.01
 AXES_DEPTH_SIGMA_M = 10.0
+MAX_OFFSET_M = 1000.0  # a measurement farther from set-down than this is garbage, not a cone
 
 QUALITIES = ("fused", "single", "disputed", "derived")
 CONE_COLUMNS = (
@@ -144,16 +145,39 @@ def _fmt(v: float, digits: int) -> str:
 
 def epochs(measurements: Iterable[Measurement], window_s: float) -> Iterator[list[Measurement]]:
     """Groups measurements by capture time: an epoch holds every measurement captured within
-    window_s of its first one. Input in any order; epochs come out in time order."""
+    window_s of its first one, and at most one frame of each camera (its next frame starts the
+    next epoch: two frames of one camera are not two cameras). Input in any order; epochs come
+    out in time order."""
     pending = sorted(measurements, key=lambda m: (m.t_s, m.camera))
     group: list[Measurement] = []
+    frames: dict[str, float] = {}  # camera -> capture time of its frame in this epoch
     for m in pending:
-        if group and m.t_s - group[0].t_s > window_s:
+        again = frames.get(m.camera, m.t_s) != m.t_s
+        if group and (m.t_s - group[0].t_s > window_s or again):
             yield group
             group = []
+            frames = {}
         group.append(m)
+        frames[m.camera] = m.t_s
     if group:
         yield group
+
+
+def usable(m: Measurement) -> bool:
+    """A finite offset and a covariance that is symmetric positive definite: anything else
+    (a zero covariance, a NaN, 1e300 m) would make the fusion singular or leave the filter NaN
+    for good."""
+    x = np.asarray(m.offset_m, dtype=np.float64)
+    C = np.asarray(m.cov_m2, dtype=np.float64)
+    if x.shape != (3,) or C.shape != (3, 3) or not np.all(np.isfinite(x)):
+        return False
+    if np.abs(x).max() > MAX_OFFSET_M or not np.all(np.isfinite(C)) or not np.allclose(C, C.T):
+        return False
+    try:
+        np.linalg.cholesky(C)
+    except np.linalg.LinAlgError:
+        return False
+    return bool(np.linalg.cond(C) < 1e12)
 
 
 # ---------------------------------------------------------------- combining one cone
@@ -243,6 +267,7 @@ class _ConeTrack:
     last_offset_m: np.ndarray | None = None
     last_cov_m2: np.ndarray | None = None
     strikes: int = 0
+    disputed: bool = False  # its last epoch's cameras disagreed with no referee
     velocity_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
     agreed_s: dict[str, float] = field(default_factory=dict)  # camera -> its last value used
 
@@ -299,7 +324,7 @@ class ConeTracker:
         frame = max(m.frame for m in group)
         by_cone: dict[str, list[Measurement]] = {}
         for m in group:
-            if m.cone in self.tracks:
+            if m.cone in self.tracks and usable(m):
                 by_cone.setdefault(m.cone, []).append(m)
         measured = [self._update(self.tracks[c], ms, t_epoch, frame) for c, ms in by_cone.items()]
         measured = [s for s in measured if s is not None]
@@ -319,17 +344,27 @@ class ConeTracker:
             else:
                 Cs.append(np.asarray(m.cov_m2, dtype=np.float64))
         predicted = self._predicted(track, t_s)
+        # A prediction that grew out of a dispute (the mean of two cameras that disagree) is no
+        # referee: it would pick a camera at random and call the other one wrong.
+        referee = None if track.disputed else predicted
         if self.fusion == "axes":
             x, C = fuse(xs, Cs)
             c = Combined(x, C, tuple(range(len(xs))), (), "fused" if len(xs) > 1 else "single")
         else:
-            c = combine(xs, Cs, predicted, self.gate_chi2)
-        value, cov = self._filter(track, t_s, c.offset_m, c.cov_m2, predicted)
+            c = combine(xs, Cs, referee, self.gate_chi2)
+        track.disputed = c.quality == "disputed"
+        value, cov, held = self._filter(track, t_s, c.offset_m, c.cov_m2, predicted)
+        if held:
+            # The value is the filter's prediction: these cameras jumped away from it. Not
+            # "fused" under their names: disputed, and they are named as left out.
+            c = Combined(c.offset_m, c.cov_m2, (), tuple(sorted(c.used + c.rejected)), "disputed")
         for i in c.used:
             track.agreed_s[ms[i].camera] = ms[i].t_s
-        for i in c.rejected:
+        for i in () if held else c.rejected:
             track.agreed_s.pop(ms[i].camera, None)
         quality = c.quality
+        if quality == "fused" and len({ms[i].camera for i in c.used}) < 2:
+            quality = "single"  # two pairs of one camera: its depth axis is still poor
         if quality == "single":
             # Live cameras do not capture together: a cone whose other camera gave a value
             # that was used a moment ago is still watched by both.
@@ -367,7 +402,7 @@ class ConeTracker:
             if disagrees(x - xp, C + Cp, self.gate_chi2 * 4):
                 track.strikes += 1
                 if track.strikes < JUMP_STRIKES:
-                    return xp, Cp
+                    return xp, Cp, True
                 f.t_s = None
             track.strikes = 0
         if isinstance(f, ConstantVelocity):
@@ -375,12 +410,14 @@ class ConeTracker:
             cov = f.cov_m2
             track.velocity_m_s = f.x[3:].copy()
         elif isinstance(f, RunningAverage):
+            if track.last_t_s is None or t_s - track.last_t_s > self.stale_s:
+                f.samples.clear()  # samples from before a gap are of another position
             value = f.update(t_s, x)
             cov = C
         else:
             value, cov = x, C
         track.last_t_s, track.last_offset_m, track.last_cov_m2 = t_s, value, cov
-        return value, cov
+        return value, cov, False
 
     def _rigid(self, measured: list[ConeState], t_s: float, frame: int) -> list[ConeState]:
         """Heading and tilt from the cones with a value now, and the derived cones."""

@@ -413,8 +413,9 @@ def visible_availability(pairs_path: Path, visibility_path: Path) -> list[dict]:
     vis = _read_csv(visibility_path, VISIBILITY_COLUMNS, "visibility")
     if not pairs_path.is_file():
         raise EvalError(f"{pairs_path}: the pair measurements beside the cones file are missing")
+    # By pair too: a camera with two pairs that measured one of them has not measured both.
     seen = {
-        (r["camera"], int(_float(r, "frame", pairs_path, i)))
+        (r["camera"], r["pair"], int(_float(r, "frame", pairs_path, i)))
         for i, r in enumerate(_read_csv(pairs_path, OFFSET_COLUMNS[:5], "offsets"), start=2)
     }
     counts: dict[str, list[int]] = defaultdict(lambda: [0, 0])
@@ -422,7 +423,7 @@ def visible_availability(pairs_path: Path, visibility_path: Path) -> list[dict]:
         if r["in_view"] == "1":
             c = counts[r["camera"]]
             c[0] += 1
-            c[1] += (r["camera"], int(_float(r, "frame", visibility_path, i))) in seen
+            c[1] += (r["camera"], r["pair"], int(_float(r, "frame", visibility_path, i))) in seen
     return [
         {
             "camera": cam,

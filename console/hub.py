@@ -36,6 +36,7 @@ log = logging.getLogger("topside.hub")
 DEFAULT_PUBLISH = "tcp://127.0.0.1:5600"
 LATENCY_S = 0.05  # wait this long past a capture time for the other cameras of its epoch
 STALE_S = 2.0  # no heartbeat for this long: the hub reports the camera lost
+FUTURE_S = 10.0  # a capture time this far ahead of the hub's clock is refused (a wrong clock)
 SESSION_EVERY_S = 1.0
 ERROR_LOG_EVERY_S = 5.0
 
@@ -58,6 +59,7 @@ class HubStats:
     decode_errors: int = 0
     late: int = 0
     cone_states: int = 0
+    tracking_errors: int = 0
     last_error: str | None = None
 
 
@@ -182,6 +184,16 @@ class Hub:
             self._decode_error(f"{msg.kind}.{msg.name}: camera not in the site", received_s)
             return
         body = msg.body
+        if msg.kind in ("meas", "health") and body["camera"] != msg.name:
+            text = f"{msg.kind}.{msg.name}: field camera is {body['camera'][:40]!r}"
+            self._decode_error(text, received_s)
+            return
+        if msg.kind == "meas" and body["t_s"] > received_s + FUTURE_S:
+            ahead = body["t_s"] - received_s
+            self._decode_error(
+                f"{msg.kind}.{msg.name}: capture time {ahead:.3g} s ahead", received_s
+            )
+            return
         seq = body.get("seq")
         if isinstance(seq, int):
             last = view.last_seq.get(msg.kind)
@@ -258,14 +270,38 @@ class Hub:
         ready = [b for b in self.buffer if b[0].t_s <= horizon_s]
         if not ready:
             return []
-        self.buffer = [b for b in self.buffer if b[0].t_s > horizon_s]
+        groups = list(epochs([m for m, _, _ in ready], self.window_s))
+        if groups[-1][0].t_s + self.window_s > horizon_s:
+            # The newest epoch may still be filling: the other cameras' frames of it were
+            # captured up to window_s later and have not had latency_s to arrive. Tracked
+            # now, each camera would be an epoch of its own and never checked against the
+            # others.
+            held = {id(m) for m in groups.pop()}
+        else:
+            held = set()
+        if not groups:
+            return []
+        self.buffer = [b for b in self.buffer if b[0].t_s > horizon_s or id(b[0]) in held]
         out: list[ConeState] = []
-        for group in epochs([m for m, _, _ in ready], self.window_s):
-            for state in self.tracker.step(group):
+        for group in groups:
+            try:
+                states = self.tracker.step(group)
+            except Exception as exc:  # a bug or a value nobody foresaw must not stop the hub
+                self.stats.tracking_errors += 1
+                self.stats.last_error = f"tracking failed: {exc!r}"[:500]
+                now = time.time()
+                if now - self._last_error_log_s > ERROR_LOG_EVERY_S:
+                    self._last_error_log_s = now
+                    self.recorder.event(now, "hub", "hub", self.stats.last_error)
+                    log.exception(
+                        "tracking an epoch failed (%d so far)", self.stats.tracking_errors
+                    )
+                states = []
+            for state in states:
                 out.append(state)
                 self.recorder.cone(state)
                 self._publish("cone", state.cone, cone_body(state))
-        self.horizon_s = max(self.horizon_s, max(m.t_s for m, _, _ in ready))
+        self.horizon_s = max(self.horizon_s, max(m.t_s for g in groups for m in g))
         self.stats.cone_states += len(out)
         return out
 
@@ -291,6 +327,7 @@ class Hub:
             "received": self.stats.received,
             "decode_errors": self.stats.decode_errors,
             "late": self.stats.late,
+            "tracking_errors": self.stats.tracking_errors,
             "last_error": self.stats.last_error,
             "lost_messages": {k: v.lost_messages for k, v in self.cameras.items()},
         }

@@ -180,11 +180,19 @@ class Recorder:
 
 
 def _num(v) -> float | None:
-    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else None
+    if not isinstance(v, int | float) or isinstance(v, bool):
+        return None
+    try:
+        return float(v)
+    except OverflowError:
+        return None
 
 
 def _int(v) -> int | None:
-    return int(v) if isinstance(v, int) and not isinstance(v, bool) else None
+    # SQLite's INTEGER is 64 bits: a larger int would raise OverflowError (not sqlite3.Error)
+    # in the flush, every flush, for the rest of the session.
+    ok = isinstance(v, int) and not isinstance(v, bool) and -(2**63) <= v < 2**63
+    return int(v) if ok else None
 
 
 def _str(v) -> str | None:

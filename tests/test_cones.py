@@ -325,3 +325,84 @@ def test_cameras_that_do_not_capture_together_still_count_as_two():
         qualities.append((f, s.quality))
     assert all(q == "fused" for f, q in qualities if 1 <= f < 30)
     assert all(q == "single" for f, q in qualities if f > 30 + 0.5 * 60 + 1)
+
+
+# ---------------------------------------------------------------- review fixes
+
+
+def test_two_frames_of_one_camera_are_not_two_cameras():
+    """At the hub's window (1/30 s) two frames of one 30 fps camera fell into one epoch and the
+    cone was called fused, by one camera: its next frame starts the next epoch."""
+    rng = np.random.default_rng(11)
+    truth = np.array([0.1, 0.2, 1.0])
+    ms = [measure(rng, truth, "a1", -45.0, "A", f / FPS, f) for f in range(20)]
+    groups = list(epochs(ms, 1.0 / FPS))
+    assert all(len(g) == 1 for g in groups)
+    tracker = ConeTracker(site())
+    for g in epochs(ms, 1.0 / FPS):
+        (s,) = [s for s in tracker.step(g) if s.cone == "A"]
+        assert s.quality == "single" and s.cameras == ("a1",)
+
+
+def test_a_measurement_the_fusion_cannot_use_is_left_out():
+    """A zero covariance made the fusion raise (and so stop the hub); one offset of 1e308 m left
+    the filter NaN for good, still called fused."""
+    rng = np.random.default_rng(12)
+    truth = np.array([0.1, 0.2, 1.0])
+    tracker = ConeTracker(site())
+    for f in range(10):
+        t = f / FPS
+        group = [measure(rng, truth, c, y, "A", t, f) for c, y in (("a1", -45.0), ("a2", 45.0))]
+        if f == 4:
+            group[0] = Meas(t, f, "a1", "A", truth, np.zeros((3, 3)))
+        if f == 6:
+            group[1] = Meas(t, f, "a2", "A", np.array([1e308, 0.0, 0.0]), camera_cov(45.0))
+        (s,) = [s for s in tracker.step(group) if s.cone == "A"]
+        assert np.all(np.isfinite(s.offset_m)) and np.linalg.norm(s.offset_m - truth) < 0.02
+    assert s.quality == "fused"
+
+
+def test_a_jump_held_off_is_disputed_not_fused_under_the_cameras_names():
+    rng = np.random.default_rng(13)
+    truth = np.array([0.0, 0.0, 1.0])
+    jumped = truth + np.array([0.0, 0.0, 0.5])
+    tracker = ConeTracker(site())
+    cams = (("a1", -45.0), ("a2", 45.0))
+    for f in range(30):
+        tracker.step([measure(rng, truth, c, y, "A", f / FPS, f) for c, y in cams])
+    out = []
+    for f in range(30, 33):
+        (s,) = tracker.step([measure(rng, jumped, c, y, "A", f / FPS, f) for c, y in cams])
+        out.append(s)
+    for s in out[:2]:  # held off: the prediction is shown, and said to be disputed
+        assert s.quality == "disputed" and s.cameras == () and s.rejected == ("a1", "a2")
+        assert abs(s.offset_m[2] - 1.0) < 0.02
+    assert out[2].quality == "fused" and abs(out[2].offset_m[2] - 1.5) < 0.02
+
+
+def test_two_cameras_that_disagree_from_the_start_stay_disputed():
+    """The mean of a dispute is no referee: it picked one camera at random and called the other
+    one wrong ("single", with a confident value 0.1 m off)."""
+    rng = np.random.default_rng(14)
+    truth = np.array([0.0, 0.0, 1.0])
+    tracker = ConeTracker(site())
+    for f in range(20):
+        group = [
+            measure(rng, truth, "a1", -45.0, "A", f / FPS, f),
+            measure(rng, truth, "a2", 45.0, "A", f / FPS, f, bias=(0.0, 0.0, 0.2)),
+        ]
+        (s,) = [s for s in tracker.step(group) if s.cone == "A"]
+        assert s.quality == "disputed" and s.rejected == (), (f, s.quality, s.rejected)
+
+
+def test_the_running_average_forgets_what_came_before_a_gap():
+    """The thesis filter kept its last ten samples across any gap: a cone seen again a minute
+    later, 2 m away, was shown at the mean of nine old samples and one new."""
+    rng = np.random.default_rng(15)
+    tracker = ConeTracker(site(), filter="average")
+    cams = (("a1", -45.0), ("a2", 45.0))
+    for f in range(20):
+        tracker.step([measure(rng, [0.0, 0.0, 3.0], c, y, "A", f / FPS, f) for c, y in cams])
+    t = 60.0
+    (s,) = tracker.step([measure(rng, [0.0, 0.0, 1.0], c, y, "A", t, 1800) for c, y in cams])
+    assert abs(s.offset_m[2] - 1.0) < 0.02, s.offset_m

@@ -212,3 +212,61 @@ def test_a_late_console_gets_the_current_state_at_once_and_the_session_resumes(s
     fresh = Hub(site, store, publish=publish, new_session=True)
     assert fresh.session_id != first["id"] and not fresh.resumed
     fresh.close()
+
+
+# ---------------------------------------------------------------- in process, a simulated clock
+
+
+@pytest.fixture
+def hub_here(tmp_path):
+    """A Hub in this process, fed with handle() and tick() on a clock the test sets."""
+    ports = {"p1": free_port(), "p2": free_port(), "hub": free_port()}
+    path = tmp_path / "site.toml"
+    path.write_text(SITE.format(**ports))
+    site = parse_site(path, check_files=False)
+    hub = Hub(site, tmp_path / "store.sqlite", publish=f"tcp://127.0.0.1:{ports['hub']}")
+    yield hub
+    hub.close()
+
+
+def feed(hub, messages, until_s, tick_s=0.01):
+    """messages: (arrival time, frames). Ticks every tick_s like the hub's loop; the states."""
+    messages = sorted(messages, key=lambda m: m[0])
+    now, i, states = messages[0][0], 0, []
+    while now < until_s:
+        while i < len(messages) and messages[i][0] <= now:
+            hub.handle(messages[i][1], messages[i][0])
+            i += 1
+        states += hub.tick(now)
+        now += tick_s
+    return states
+
+
+@pytest.mark.parametrize("bias_m, quality", [(0.0, "fused"), (0.2, "disputed")])
+def test_cameras_that_do_not_capture_together_are_checked_against_each_other(
+    hub_here, bias_m, quality
+):
+    """cam2 captures 15 ms after cam1. The hub tracked each camera's frame as soon as it was
+    ready, so every epoch held one camera and a camera 0.2 m off was never compared with the
+    other (the filter followed whichever came first, called fused). The newest epoch waits
+    until its window has passed."""
+    t0 = 1000.0
+    msgs = []
+    for k in range(60):
+        t1, t2 = t0 + k / 30, t0 + k / 30 + 0.015
+        msgs.append((t1 + 0.005, meas("cam1", k, t1, [0.1, 0.2, 1.0])))
+        msgs.append((t2 + 0.005, meas("cam2", k, t2, [0.1, 0.2, 1.0 + bias_m])))
+    states = [s for s in feed(hub_here, msgs, t0 + 2.5) if s.cone == "A"]
+    assert len(states) == 60 and hub_here.stats.late == 0
+    assert all(s.cameras == ("cam1", "cam2") for s in states)
+    assert all(s.quality == quality for s in states[5:]), {s.quality for s in states}
+
+
+def test_a_worker_speaking_for_another_camera_or_from_the_future_is_refused(hub_here):
+    t0 = 1000.0
+    wrong = meas("cam1", 0, t0, [0.0, 0.0, 1.0])
+    wrong[0] = b"meas.cam2"  # cam1's body under cam2's topic
+    future = meas("cam1", 1, t0 + 3600.0, [0.0, 0.0, 1.0])
+    hub_here.handle(wrong, t0)
+    hub_here.handle(future, t0)
+    assert hub_here.stats.decode_errors == 2 and hub_here.buffer == []

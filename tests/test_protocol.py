@@ -102,3 +102,27 @@ def test_truncated_or_flipped_messages_are_refused_cleanly(cut, flip):
     except ProtocolError:
         return
     protocol.measurements(msg)  # what passes the checks is usable
+
+
+def _pair_with(**over) -> dict:
+    body = meas_body()
+    body["pairs"][0].update(over)
+    return body
+
+
+@pytest.mark.parametrize(
+    "body, words",
+    [
+        (_pair_with(cov_m2=[0.0] * 9), "cov_m2 is not positive definite"),
+        (_pair_with(cov_m2=[1e-6, 0, 0, 0, -1e-6, 0, 0, 0, 1e-6]), "not positive definite"),
+        (_pair_with(cov_m2=[1e-6, 1e-7, 0, 0, 1e-6, 0, 0, 0, 1e-6]), "not symmetric"),
+        (_pair_with(offset_m=[1e300, 0.0, 0.0]), "offset_m beyond"),
+        (meas_body(seq=2**64 - 1), "field seq is out of range"),
+        (meas_body(frame=2**63), "field frame is out of range"),
+    ],
+)
+def test_values_the_hub_cannot_fuse_or_store_are_refused(body, words):
+    """A singular covariance made the hub's fusion raise; a seq beyond 64-bit signed made every
+    store flush raise OverflowError (not sqlite3.Error) and so stopped the hub."""
+    with pytest.raises(ProtocolError, match=words):
+        protocol.decode(protocol.encode("meas", "cam1", body))

@@ -19,6 +19,8 @@ SCHEMA_VERSION = 1
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # a snapshot JPEG fits; anything larger is refused
 MAX_TOPIC_BYTES = 128
 MAX_ITEMS = 256  # pairs, ids, ... in one message
+MAX_INT = 2**63 - 1  # what SQLite's INTEGER holds; msgpack carries up to 2**64 - 1
+MAX_OFFSET_M = 1000.0  # an offset from set-down beyond this is garbage, not a measurement
 
 KINDS = ("meas", "health", "snap", "cone", "alarm", "event", "session")
 SOURCE_STATES = ("opening", "live", "stalled", "reconnecting", "failed", "ended")
@@ -101,6 +103,7 @@ def decode(frames: list[bytes]) -> Message:
                 _check(p, PAIR_SCHEMA, f"{kind}.{name}: pairs[{i}]")
                 _vector(p, "offset_m", 3, f"{kind}.{name}: pairs[{i}]")
                 _vector(p, "cov_m2", 9, f"{kind}.{name}: pairs[{i}]")
+                _offset_and_covariance(p, f"{kind}.{name}: pairs[{i}]")
     return Message(kind, name, body)
 
 
@@ -128,6 +131,8 @@ def _check(body: dict, schema: dict, where: str) -> None:
             raise ProtocolError(f"{where}: field {key} is a {type(value).__name__}")
         if isinstance(value, float) and not math.isfinite(value):
             raise ProtocolError(f"{where}: field {key} is {value}")
+        if isinstance(value, int) and not -MAX_INT - 1 <= value <= MAX_INT:
+            raise ProtocolError(f"{where}: field {key} is out of range")
 
 
 def _vector(body: dict, key: str, n: int, where: str) -> None:
@@ -136,6 +141,20 @@ def _vector(body: dict, key: str, n: int, where: str) -> None:
         raise ProtocolError(f"{where}: field {key} must be {n} numbers")
     if not all(math.isfinite(x) for x in v):
         raise ProtocolError(f"{where}: field {key} is not finite")
+
+
+def _offset_and_covariance(p: dict, where: str) -> None:
+    """An offset within MAX_OFFSET_M; a covariance symmetric and positive definite (a zero or
+    singular one would make the hub's fusion fail)."""
+    if max(abs(float(x)) for x in p["offset_m"]) > MAX_OFFSET_M:
+        raise ProtocolError(f"{where}: field offset_m beyond {MAX_OFFSET_M:g} m")
+    C = np.array(p["cov_m2"], dtype=np.float64).reshape(3, 3)
+    if not np.allclose(C, C.T):
+        raise ProtocolError(f"{where}: field cov_m2 is not symmetric")
+    try:
+        np.linalg.cholesky(C)
+    except np.linalg.LinAlgError:
+        raise ProtocolError(f"{where}: field cov_m2 is not positive definite") from None
 
 
 # ---------------------------------------------------------------- bodies
