@@ -340,6 +340,7 @@ def cmd_hub(args: argparse.Namespace) -> int:
         bind=args.bind,
         new_session=args.new_session,
         seconds=args.seconds,
+        latency_s=args.latency_ms / 1000.0,
     )
 
 
@@ -590,6 +591,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="also bind a subscriber here for workers that connect (worker --connect)",
     )
     hub.add_argument("--new-session", action="store_true", help="start a new session")
+    hub.add_argument(
+        "--latency-ms",
+        type=_positive,
+        default=50.0,
+        help="how long to wait past a capture time for the other cameras' frames of it "
+        "(default 50; raise it for a drone's radio link)",
+    )
     hub.add_argument("--seconds", type=_positive, help="stop after this long (tests, demos)")
 
     ms = add(

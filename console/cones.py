@@ -301,6 +301,7 @@ class ConeTracker:
             if p.lever_x_m or p.lever_y_m
         }
         self.heading_deg = 0.0  # the last epoch's, for the lever-arm correction
+        self.heading_t_s: float | None = None  # when it was fitted; older than stale_s: unused
 
         def make_filter():
             if filter == "kalman":
@@ -332,7 +333,9 @@ class ConeTracker:
 
     def _update(self, track: _ConeTrack, ms: list[Measurement], t_s: float, frame: int):
         xs, Cs = [], []
-        turn = yaw_matrix(self.heading_deg) - np.diag([1.0, 1.0, 1.0])  # R(psi) - I
+        fresh = self.heading_t_s is not None and t_s - self.heading_t_s <= self.stale_s
+        heading = self.heading_deg if fresh else 0.0  # a heading nobody measures is not kept
+        turn = yaw_matrix(heading) - np.diag([1.0, 1.0, 1.0])  # R(psi) - I
         for m in ms:
             x = np.asarray(m.offset_m, dtype=np.float64)
             lever = self.lever_m.get(getattr(m, "pair", None))
@@ -421,13 +424,14 @@ class ConeTracker:
 
     def _rigid(self, measured: list[ConeState], t_s: float, frame: int) -> list[ConeState]:
         """Heading and tilt from the cones with a value now, and the derived cones."""
-        known = {s.cone: (s.offset_m, s.cov_m2) for s in measured}
+        # A disputed cone is nobody's reference: it feeds neither the heading nor a derived cone.
+        known = {s.cone: (s.offset_m, s.cov_m2) for s in measured if s.quality != "disputed"}
         for name, tr in self.tracks.items():  # cones measured recently, moved to now
-            if name not in known and tr.last_t_s is not None and t_s - tr.last_t_s <= self.stale_s:
-                known[name] = (
-                    tr.last_offset_m + tr.velocity_m_s * (t_s - tr.last_t_s),
-                    tr.last_cov_m2,
-                )
+            if name in known or any(s.cone == name for s in measured):
+                continue
+            if tr.last_t_s is not None and t_s - tr.last_t_s <= self.stale_s and not tr.disputed:
+                moved = self._predicted(tr, t_s)  # its covariance grown for the age
+                known[name] = moved if moved is not None else (tr.last_offset_m, tr.last_cov_m2)
         if len(known) < 2:
             return measured
         names = sorted(known)
@@ -435,7 +439,7 @@ class ConeTracker:
         offsets = np.array([known[n][0] for n in names])
         sig = np.array([np.sqrt(np.diag(known[n][1])) for n in names])
         motion = planar_motion(nominal, offsets[:, :2])
-        self.heading_deg = motion.yaw_deg
+        self.heading_deg, self.heading_t_s = motion.yaw_deg, t_s
         tilt = tilt_deg(nominal, offsets[:, 2]) if len(names) >= 3 else None
         out = [_with(s, motion.yaw_deg, tilt) for s in measured]
         targets = [n for n in self.tracks if n not in known]

@@ -144,7 +144,7 @@ def render(state: LiveState, now: float, width: int = 80) -> str:
     heading = None
     for name in sorted(state.cones):
         c = state.cones[name]
-        age = now - state.received_s.get(f"cone.{name}", 0.0)
+        age = now - float(c.get("t_s", 0.0))  # a cached value from the hub is old, not new
         dx, dy, dz = c["offset_m"]
         quality = "STALE" if age > STALE_S else c["quality"].upper()
         if c.get("heading_deg") is not None:
@@ -159,7 +159,7 @@ def render(state: LiveState, now: float, width: int = 80) -> str:
     lines.append("camera      state        fps  p99 ms  markers  last error")
     for name in sorted(state.health):
         h = state.health[name]
-        age = now - state.received_s.get(f"health.{name}", 0.0)
+        age = now - float(h.get("t_s", 0.0))
         st = "STALE" if age > 2 * STALE_S else h.get("state", "?")
         seen = len(h.get("markers_seen") or [])
         expected = len(h.get("markers_expected") or [])

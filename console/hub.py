@@ -51,6 +51,8 @@ class CameraView:
     lost_messages: int = 0
     lost: bool = False
     health: dict | None = None
+    late: int = 0  # measurements that came after their epoch had been tracked
+    last_late_event_s: float = 0.0
 
 
 @dataclass
@@ -211,6 +213,18 @@ class Hub:
                 self.recorder.pair(m, seq, received_s)
                 if m.t_s <= self.horizon_s:
                     self.stats.late += 1  # recorded raw; too late for its epoch
+                    view.late += 1
+                    if received_s - view.last_late_event_s > ERROR_LOG_EVERY_S:
+                        view.last_late_event_s = received_s
+                        self.recorder.event(
+                            received_s,
+                            "late",
+                            msg.name,
+                            f"camera {msg.name}: {view.late} measurements arrived "
+                            f"{received_s - m.t_s:.3f} s after capture, later than the "
+                            f"{self.latency_s * 1000:.0f} ms the hub waits: recorded, not "
+                            "tracked (raise hub --latency-ms, or check the link and clocks)",
+                        )
                 else:
                     self.buffer.append((m, seq, received_s))
         elif msg.kind == "health":

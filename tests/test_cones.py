@@ -406,3 +406,38 @@ def test_the_running_average_forgets_what_came_before_a_gap():
     t = 60.0
     (s,) = tracker.step([measure(rng, [0.0, 0.0, 1.0], c, y, "A", t, 1800) for c, y in cams])
     assert abs(s.offset_m[2] - 1.0) < 0.02, s.offset_m
+
+
+def test_a_heading_nobody_measures_any_more_is_not_used():
+    """With one cone left, the heading of before is not kept for the lever-arm correction."""
+    s = replace_lever(site(), {"pa1": (5.0, 0.0)})
+    tracker = ConeTracker(s, filter="none")
+    tracker.heading_deg, tracker.heading_t_s = 1.0, 0.0
+    m = PairMeas(10.0, 300, "a1", "A", np.array([0.0, 0.0, 1.0]), camera_cov(-45.0), "pa1")
+    (state,) = [st for st in tracker.step([m]) if st.cone == "A"]
+    assert np.allclose(state.offset_m, [0.0, 0.0, 1.0])  # 10 s later: no 87 mm correction
+
+
+def test_a_disputed_cone_feeds_neither_heading_nor_derived_cones():
+    rng = np.random.default_rng(14)
+    cams = (("a1", "A", -45.0), ("a2", "A", 45.0), ("d1", "D", -45.0), ("d2", "D", 45.0))
+    tracker = ConeTracker(site(cams))
+    group = [measure(rng, np.zeros(3), c, y, cone, 0.0, 0) for c, cone, y in cams[2:]]
+    group += [
+        measure(rng, np.zeros(3), "a1", -45.0, "A", 0.0, 0),
+        measure(rng, np.zeros(3), "a2", 45.0, "A", 0.0, 0, bias=(0.0, 0.0, 0.3)),
+    ]
+    states = {s.cone: s for s in tracker.step(group)}
+    assert states["A"].quality == "disputed"
+    assert "B" not in states and "C" not in states  # one good cone cannot place the others
+    assert math.isnan(states["D"].heading_deg)
+
+
+def replace_lever(s: Site, levers: dict) -> Site:
+    from dataclasses import replace
+
+    pairs = tuple(
+        replace(p, lever_x_m=levers[p.id][0], lever_y_m=levers[p.id][1]) if p.id in levers else p
+        for p in s.pairs
+    )
+    return replace(s, pairs=pairs)
