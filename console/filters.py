@@ -62,7 +62,8 @@ class ConstantVelocity:
         S = self.P[:3, :3] + R
         K = self.P[:, :3] @ np.linalg.inv(S)
         self.x = self.x + K @ (z - self.x[:3])
-        self.P = (np.eye(6) - K[:, :3] @ np.eye(3, 6)) @ self.P
+        IKH = np.eye(6) - K @ np.eye(3, 6)
+        self.P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form: symmetric over six hours
         return self.x[:3].copy()
 
     @property
