@@ -213,7 +213,8 @@ def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
                 continue
             msg = protocol.decode(sub.recv_multipart())
             now = time.time()
-            if msg.kind == "cone" and msg.body["quality"] != "derived":
+            settled = now - t0 > 2.0  # the first are the hub's cached last values, old on purpose
+            if msg.kind == "cone" and msg.body["quality"] != "derived" and settled:
                 lat.append(now - msg.body["t_s"])
             elif msg.kind == "health":
                 health[msg.name] = msg.body
