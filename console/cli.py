@@ -511,7 +511,10 @@ def build_parser() -> argparse.ArgumentParser:
         cmd_eval,
         "accuracy of offsets against truth (thesis metrics)",
         "Per cone and axis: e_MAE, |e|_MAX, sigma_e (N-1), mu_e (thesis eqs 5.3-5.6), p95 |e|, "
-        "availability and lag in frames; per camera in its own pair frame, per cone fused.",
+        "availability and lag in frames. Of pair rows: per camera in its own pair frame, per "
+        "cone fused. Of tracked cones (replay --cones): monitored and derived cones apart, the "
+        "heading, and with the bundle's visibility.csv each camera's availability over the "
+        "frames its pair was in view.",
     )
     ev.add_argument(
         "offsets", type=Path, help="offsets CSV from `topside replay` (with or without --cones)"
