@@ -35,6 +35,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from console.evaluate import evaluate_cones  # noqa: E402
+from console.evaluate import read_truth as evaluate_read_truth  # noqa: E402
 from console.replay import replay  # noqa: E402
 from worker.sim.bundle import render_bundle  # noqa: E402
 from worker.sim.scenarios import SCENARIOS  # noqa: E402
@@ -108,15 +109,10 @@ def read_cones(path: Path) -> dict[tuple[str, int], tuple[np.ndarray, str]]:
 
 
 def read_truth(path: Path) -> tuple[dict[tuple[str, int], np.ndarray], set[str], int]:
-    truth, monitored, frames = {}, set(), set()
-    with path.open(newline="") as fh:
-        for r in csv.DictReader(fh):
-            key = (r["cone"], int(r["frame"]))
-            truth[key] = np.array([float(r[k]) for k in ("dx_m", "dy_m", "dz_m")])
-            frames.add(key[1])
-            if r.get("monitored", "1") != "0":
-                monitored.add(r["cone"])
-    return truth, monitored, len(frames)
+    """Truth keyed by (cone, frame), the monitored cones and the frame count."""
+    by_cone, _, monitored = evaluate_read_truth(path)
+    truth = {(c, f): v for c, frames in by_cone.items() for f, v in frames.items()}
+    return truth, monitored, len({f for _, f in truth})
 
 
 def pooled(errors: np.ndarray) -> dict:

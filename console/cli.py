@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 
 from console.cones import FILTERS, FUSIONS
+from db.site import SITE_ENV
 from db.store import DB_ENV, DEFAULT_DB
 from worker import software_version
 from worker.calibration import CalibrationError
@@ -307,8 +308,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 # ---- live: hub, worker -------------------------------------------------------------------------
-
-SITE_ENV = "TOPSIDE_SITE"
 
 
 def _load_site(args: argparse.Namespace, check_files: bool = True):

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -469,8 +469,6 @@ class ConeTracker:
 
 
 def _with(s: ConeState, heading_deg: float, tilt) -> ConeState:
-    from dataclasses import replace
-
     return replace(s, heading_deg=heading_deg, tilt_deg=tilt)
 
 

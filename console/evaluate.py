@@ -171,16 +171,10 @@ def _no_nan(o):
 
 def evaluate(offsets_path: Path, truth_path: Path) -> Evaluation:
     offsets_path, truth_path = Path(offsets_path), Path(truth_path)
-    truth_rows = _read_csv(truth_path, TRUTH_COLUMNS, "truth")
+    every_cone, _, monitored = read_truth(truth_path)
+    # A cone no camera watches is scored as derived, by evaluate_cones.
+    truth = {c: every_cone[c] for c in monitored}
     rows = _read_csv(offsets_path, OFFSET_COLUMNS[:18], "offsets")
-    truth: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
-    for i, r in enumerate(truth_rows, start=2):
-        if r.get("monitored", "1") == "0":
-            continue  # a cone no camera watches: scored as derived by evaluate_cones
-        v = [_float(r, k, truth_path, i) for k in ("dx_m", "dy_m", "dz_m")]
-        truth[r["cone"]][int(_float(r, "frame", truth_path, i))] = np.array(v)
-    if not truth:
-        raise EvalError(f"{truth_path}: no truth rows")
 
     per_frame: dict[tuple[str, int], list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
     local: dict[tuple[str, str], dict[int, np.ndarray]] = defaultdict(dict)
@@ -311,7 +305,10 @@ def is_cones_file(path: Path) -> bool:
     return "quality" in header and "camera" not in header
 
 
-def _read_truth(truth_path: Path):
+def read_truth(
+    truth_path: Path,
+) -> tuple[dict[str, dict[int, np.ndarray]], dict[int, float], set[str]]:
+    """A bundle's truth.csv: cone -> frame -> (dx, dy, dz); frame -> heading; monitored cones."""
     rows = _read_csv(truth_path, TRUTH_COLUMNS, "truth")
     truth: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
     heading: dict[int, float] = {}
@@ -334,7 +331,7 @@ def evaluate_cones(
     cones_path: Path, truth_path: Path, visibility_path: Path | None = None
 ) -> ConeEvaluation:
     cones_path, truth_path = Path(cones_path), Path(truth_path)
-    truth, heading_truth, monitored = _read_truth(truth_path)
+    truth, heading_truth, monitored = read_truth(truth_path)
     rows = _read_csv(cones_path, CONE_REQUIRED, "cones")
     measured: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
     derived: dict[str, dict[int, np.ndarray]] = defaultdict(dict)

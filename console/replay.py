@@ -10,7 +10,7 @@ from pathlib import Path
 from console.cones import CONE_COLUMNS, ConeTracker
 from console.evaluate import OFFSET_COLUMNS
 from db.site import Site, parse_site
-from worker.calibration import Calibration, CalibrationError
+from worker.calibration import CalibrationError, camera_calibration
 from worker.measure import CameraMeasurer, PairMeasurement, SingleMeasurement
 from worker.sources import SourceError, open_source
 
@@ -130,13 +130,10 @@ def _replay_pairs(
     chosen = [site.camera(c) for c in cameras] if cameras else list(site.cameras)
     plan = []
     for cam in chosen:
-        path = cam.calibration_path(site)
-        if path is None:
-            raise ReplayError(f"{site.path}: camera {cam.id} has no calibration")
         try:
-            calib = Calibration.load(path)
+            calib = camera_calibration(site, cam)
         except CalibrationError as exc:
-            raise ReplayError(f"camera {cam.id}: {exc}") from None
+            raise ReplayError(str(exc)) from None
         try:
             source = open_source(cam.source, site.path.parent)
             total = source.frame_count()

@@ -260,6 +260,7 @@ _OPTIONAL = {
 
 _ENDPOINT = re.compile(r"(tcp://[A-Za-z0-9.\-\[\]:*]+:\d{1,5}|ipc://\S+)")
 DEFAULT_PORT = 5600
+SITE_ENV = "TOPSIDE_SITE"  # the site file of `topside worker` and `topside hub` (systemd sets it)
 
 
 def camera_endpoint(site: Site, camera: Camera) -> str:

@@ -93,3 +93,14 @@ class Calibration:
         if not isinstance(data, dict):
             raise CalibrationError(f"{path}: not a calibration JSON object")
         return cls.from_json(data, where=str(path))
+
+
+def camera_calibration(site, camera) -> Calibration:
+    """The calibration a site file names for one of its cameras (db.site Site, Camera)."""
+    path = camera.calibration_path(site)
+    if path is None:
+        raise CalibrationError(f"{site.path}: camera {camera.id} has no calibration")
+    try:
+        return Calibration.load(path)
+    except CalibrationError as exc:
+        raise CalibrationError(f"camera {camera.id}: {exc}") from None

@@ -23,9 +23,9 @@ from pathlib import Path
 
 import zmq
 
-from db.site import Camera, Site, SiteError, camera_endpoint, parse_site
+from db.site import SITE_ENV, Camera, Site, SiteError, camera_endpoint, parse_site
 from worker import software_version
-from worker.calibration import Calibration, CalibrationError
+from worker.calibration import Calibration, CalibrationError, camera_calibration
 from worker.health import STALL_S, Health, marker_side_px, one_line, source_state
 from worker.measure import CORNERS, METHODS, CameraMeasurer
 from worker.notify import Notifier, watchdog_interval_s
@@ -47,7 +47,6 @@ HEARTBEAT_S = 0.5  # twice the 1 Hz the protocol asks for, so a late one still m
 POLL_S = 0.1  # the main loop looks at the stop flag at least this often
 LINGER_MS = 200  # on exit, queued messages get this long to leave: SIGTERM to exit < 1 s
 JOIN_S = 0.3
-SITE_ENV = "TOPSIDE_SITE"  # as for `topside hub`: a systemd unit may set it once for all
 
 
 class WorkerError(Exception):
@@ -84,13 +83,10 @@ def load_config(args: argparse.Namespace) -> WorkerConfig:
         camera = site.camera(args.camera)
     except KeyError as exc:
         raise WorkerError(str(exc).strip("'\"")) from None
-    path = camera.calibration_path(site)
-    if path is None:
-        raise WorkerError(f"{site.path}: camera {camera.id} has no calibration")
     try:
-        calibration = Calibration.load(path)
+        calibration = camera_calibration(site, camera)
     except CalibrationError as exc:
-        raise WorkerError(f"camera {camera.id}: {one_line(exc)}") from None
+        raise WorkerError(one_line(exc)) from None
     if args.connect:
         endpoint, connect = args.connect, True
     else:

@@ -336,7 +336,7 @@ class SimSource:
         self.skipped = 0
 
     def open(self) -> None:
-        from worker.sim.bundle import build_renderer
+        from worker.sim.bundle import scenario_renderer
         from worker.sim.scenarios import CAMERA_MODELS, SCENARIOS
 
         where = f"sim://{self.scenario}"
@@ -376,16 +376,7 @@ class SimSource:
             )
         motion = spec.motion()
         self.duration_s = motion.duration_s
-        self.renderer = build_renderer(
-            layout,
-            cam,
-            motion,
-            model,
-            seed,
-            effects=spec.effects,
-            occluders=spec.occluders,
-            drone_motion=spec.drone_motion,
-        )
+        self.renderer = scenario_renderer(spec, cam, motion, model, seed)
 
     def read(self) -> tuple[float, np.ndarray | None]:
         """The next frame: with ?epoch=UNIX_S every worker of a scene shares one clock (the

@@ -32,6 +32,7 @@ from worker.sim.scenarios import (
     Layout,
     OccluderSpec,
     PairSpec,
+    ScenarioSpec,
     SceneMotion,
     Trajectory,
     marker_centre_m,
@@ -223,6 +224,23 @@ def build_renderer(
     )
 
 
+def scenario_renderer(
+    spec: ScenarioSpec, cam: CameraSpec, motion: SceneMotion, model: CameraModel, seed: int = 0
+) -> CameraRenderer:
+    """One camera of scenario `spec` with its effects, occluders and drone motion: the same
+    frames for a bundle's video and for a live sim:// source."""
+    return build_renderer(
+        spec.layout,
+        cam,
+        motion,
+        model,
+        seed,
+        effects=spec.effects,
+        occluders=spec.occluders,
+        drone_motion=spec.drone_motion,
+    )
+
+
 def _lever_m(layout: Layout, pair) -> tuple[float, float]:
     """The topside target's centre from its cone's axis, horizontally (the site's lever)."""
     cone = layout.cone(pair.cone)
@@ -306,19 +324,7 @@ def render_bundle(
     parse_site(site_path)
 
     size_px = (model.width_px, model.height_px)
-    renderers = [
-        build_renderer(
-            layout,
-            cam,
-            motion,
-            model,
-            seed,
-            effects=spec.effects,
-            occluders=spec.occluders,
-            drone_motion=spec.drone_motion,
-        )
-        for cam in layout.cameras
-    ]
+    renderers = [scenario_renderer(spec, cam, motion, model, seed) for cam in layout.cameras]
     videos = [out_dir / "videos" / f"{c.id}.avi" for c in layout.cameras]
     writers = [_open_video(path, fps, size_px) for path in videos]
     times_s = np.arange(n_frames) / fps
