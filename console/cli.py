@@ -298,7 +298,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             args.camera,
             args.fps,
             seconds=args.seconds,
-            headless=args.headless or args.json,
+            headless=args.headless or args.json or not sys.stdout.isatty(),
             keep=args.out,
         )
     except RuntimeError as exc:
@@ -347,6 +347,22 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from worker.run import main as worker_main
 
     return worker_main(args)
+
+
+def cmd_console(args: argparse.Namespace) -> int:
+    if args.web is not None:
+        if args.host not in ("127.0.0.1", "localhost", "::1") and not args.open:
+            raise UserError(
+                f"--host {args.host} serves the console beyond this box: add --open to mean it"
+            )
+        from console.app import serve_web
+
+        return serve_web(args.hub, args.web, args.host)
+    if not sys.stdout.isatty():
+        raise UserError("the console needs a terminal (or serve it to a browser with --web PORT)")
+    from console.app import run_console
+
+    return run_console(args.hub, args.export_dir)
 
 
 def cmd_marker_size(args: argparse.Namespace) -> int:
@@ -601,6 +617,44 @@ def build_parser() -> argparse.ArgumentParser:
         "(default 50; raise it for a drone's radio link)",
     )
     hub.add_argument("--seconds", type=_positive, help="stop after this long (tests, demos)")
+
+    con = add(
+        "console",
+        cmd_console,
+        "the operator's screen: four cones, heading, camera health, alarms, session",
+        "The Textual console: subscribes to the hub and shows the four cones' bullseyes (green "
+        "zone the cone's largest diameter, tracker its smallest), the vertical clearance, heading "
+        "and tilt, each camera's health, the alarms and the session, and the selected camera's "
+        "annotated snapshot. Keyboard only; the keys are in the footer. Quitting it never stops "
+        "the recording (the hub records on its own). Reads on a monochrome terminal and with "
+        "NO_COLOR.",
+    )
+    con.add_argument(
+        "--hub",
+        default="tcp://127.0.0.1:5600",
+        metavar="ENDPOINT",
+        help="the hub's publish endpoint (default tcp://127.0.0.1:5600)",
+    )
+    con.add_argument(
+        "--web",
+        type=int,
+        metavar="PORT",
+        help="serve the console to a browser on this port instead (textual-serve)",
+    )
+    con.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="with --web: the address to serve on (default 127.0.0.1, this box only)",
+    )
+    con.add_argument(
+        "--open", action="store_true", help="with --web: allow a --host other than this box"
+    )
+    con.add_argument(
+        "--export-dir",
+        type=Path,
+        default=Path("exports"),
+        help="where the export key writes (default ./exports)",
+    )
 
     ms = add(
         "marker-size",

@@ -1,9 +1,9 @@
 """`topside demo`: the whole live pipeline on this box from the repository alone.
 
 It writes a site whose cameras are the simulator's (sim:// sources, one calibration each), starts
-the hub and one worker process per camera, and shows the state the hub publishes, until Ctrl-C
-or --seconds. Every process it started is stopped on the way out (SIGTERM, then SIGKILL after
-a grace period), whatever ends the demo.
+the hub and one worker process per camera, and runs the console (console/app.py) until the
+operator quits it, Ctrl-C or --seconds. Every process it started is stopped on the way out
+(SIGTERM, then SIGKILL after a grace period), whatever ends the demo.
 """
 
 from __future__ import annotations
@@ -16,22 +16,16 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import zmq
-
+from console.view import HubClient, LiveState
 from db.site import site_to_toml
-from worker import protocol
-from worker.protocol import ProtocolError
 
 DEFAULT_SCENARIO = "c2-p8"
 DEFAULT_MODEL = "half"
 DEFAULT_FPS = 15.0
 GRACE_S = 5.0
-REDRAW_S = 0.5
-STALE_S = 1.0
 
 
 def free_port() -> int:
@@ -106,78 +100,6 @@ class Processes:
         return codes
 
 
-@dataclass
-class LiveState:
-    cones: dict[str, dict] = field(default_factory=dict)
-    health: dict[str, dict] = field(default_factory=dict)
-    session: dict | None = None
-    received_s: dict[str, float] = field(default_factory=dict)
-    cone_messages: int = 0
-    bad: int = 0
-
-    def take(self, frames: list[bytes], now: float) -> None:
-        try:
-            msg = protocol.decode(frames)
-        except ProtocolError:
-            self.bad += 1
-            return
-        self.received_s[f"{msg.kind}.{msg.name}"] = now
-        if msg.kind == "cone":
-            self.cones[msg.name] = msg.body
-            self.cone_messages += 1
-        elif msg.kind == "health":
-            self.health[msg.name] = msg.body
-        elif msg.kind == "session":
-            self.session = msg.body
-
-
-def words(dx: float, dy: float) -> str:
-    """The crew's words for a horizontal offset: x to port, y astern."""
-    side = f"{abs(dx):.2f} m to {'port' if dx >= 0 else 'starboard'}"
-    fore = f"{abs(dy):.2f} m {'astern' if dy >= 0 else 'ahead'}"
-    return f"{side}, {fore}"
-
-
-def render(state: LiveState, now: float, width: int = 80) -> str:
-    """The plain live text view (until the console): cones, cameras, session; 80 columns."""
-    lines = [f"topside demo  {time.strftime('%H:%M:%S', time.localtime(now))}  (Ctrl-C stops)"]
-    heading = None
-    for name in sorted(state.cones):
-        c = state.cones[name]
-        age = now - float(c.get("t_s", 0.0))  # a cached value from the hub is old, not new
-        dx, dy, dz = c["offset_m"]
-        quality = "STALE" if age > STALE_S else c["quality"].upper()
-        if c.get("heading_deg") is not None:
-            heading = c["heading_deg"]
-        lines.append(
-            f"cone {name}  {quality:<8} dx {dx:+.3f}  dy {dy:+.3f}  dz {dz:+.3f} m"
-            f"   clearance {c['clearance_m']:+.2f} m"[:width]
-        )
-        lines.append(f"        {words(dx, dy)}"[:width])
-    if heading is not None:
-        lines.append(f"heading {heading:+.2f} deg")
-    lines.append("camera      state        fps  p99 ms  markers  last error")
-    for name in sorted(state.health):
-        h = state.health[name]
-        age = now - float(h.get("t_s", 0.0))
-        st = "STALE" if age > 2 * STALE_S else h.get("state", "?")
-        seen = len(h.get("markers_seen") or [])
-        expected = len(h.get("markers_expected") or [])
-        p99 = h.get("proc_ms_p99")
-        p99_text = f"{p99:7.1f}" if isinstance(p99, int | float) else "      -"
-        lines.append(
-            f"{name:<11} {st:<11}{h.get('fps', 0.0):5.1f} {p99_text}  {seen:>3}/{expected:<3}"
-            f"  {h.get('last_error') or ''}"[:width]
-        )
-    s = state.session
-    if s:
-        lines.append(
-            f"session {s['session']}: recording, {s['rows_written']} rows, "
-            f"store {s['store_bytes'] / 1e6:.1f} MB, {s['decode_errors']} bad messages"[:width]
-        )
-    return "\n".join(lines)
-
-
 def run_demo(
     scenario: str = DEFAULT_SCENARIO,
     model: str = DEFAULT_MODEL,
@@ -185,17 +107,20 @@ def run_demo(
     seconds: float | None = None,
     headless: bool = False,
     keep: Path | None = None,
-    emit: Callable[[str], None] = print,
 ) -> dict:
-    """Runs the demo; returns the summary (the headless output)."""
+    """Runs the demo: the Textual console in the foreground until the operator quits it (or
+    --seconds), or headless; returns the summary."""
     scratch = Path(tempfile.mkdtemp(prefix="topside-demo-")) if keep is None else Path(keep)
     scratch.mkdir(parents=True, exist_ok=True)
     procs = Processes()
-    state = LiveState()
-    ctx = zmq.Context.instance()
-    sub = ctx.socket(zmq.SUB)
-    sub.setsockopt(zmq.LINGER, 0)
+    client: HubClient | None = None
     started = time.monotonic()
+    failure: list[str] = []
+
+    def terminate(*_) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, terminate)
     try:
         site_path = write_live_site(scenario, model, fps, scratch)
         store = scratch / "topside.sqlite"
@@ -207,46 +132,59 @@ def run_demo(
         site = parse_site(site_path)
         for cam in site.cameras:
             procs.start(cam.id, ["worker", "--camera", cam.id, *env_site], scratch)
-        sub.connect(publish)
-        for prefix in (b"cone.", b"health.", b"session."):
-            sub.setsockopt(zmq.SUBSCRIBE, prefix)
-        last_draw = 0.0
-        while seconds is None or time.monotonic() - started < seconds:
-            if sub.poll(50):
-                while True:
-                    try:
-                        state.take(sub.recv_multipart(zmq.NOBLOCK), time.time())
-                    except zmq.Again:
-                        break
+        client = HubClient(publish).start()
+
+        def check() -> bool:
+            """False when the demo must end: time is up, or one of its processes died."""
             dead = procs.dead()
             if dead:
                 name = dead[0]
-                raise RuntimeError(
+                failure.append(
                     f"the {name} process stopped: {procs.last_line(name)} (log: {procs.logs[name]})"
                 )
-            if not headless and time.monotonic() - last_draw >= REDRAW_S:
-                last_draw = time.monotonic()
-                emit("\x1b[H\x1b[2J" + render(state, time.time()))
+                return False
+            return seconds is None or time.monotonic() - started < seconds
+
+        if headless:
+            while check():
+                time.sleep(0.1)
+        else:
+            from console.app import TopsideConsole
+
+            app = TopsideConsole(publish, client=client, export_dir=scratch / "exports")
+            app.watchdog = check
+            app.run()
     except KeyboardInterrupt:
         pass
     finally:
-        sub.close(0)
+        signal.signal(signal.SIGTERM, previous)
+        if client is not None:
+            client.stop()
         codes = procs.stop()
         if keep is None:
             shutil.rmtree(scratch, ignore_errors=True)
+    if failure:
+        raise RuntimeError(failure[0])
+    state = client.state if client is not None else LiveState()
     summary = {
         "scenario": scenario,
         "seconds": time.monotonic() - started,
         "exit_codes": codes,
         "cone_messages": state.cone_messages,
         "cones": {
-            k: {"quality": v["quality"], "offset_m": v["offset_m"]} for k, v in state.cones.items()
+            k: {"quality": v.body["quality"], "offset_m": v.body["offset_m"]}
+            for k, v in state.cones.items()
         },
         "cameras": {
-            k: {"state": v.get("state"), "fps": v.get("fps"), "proc_ms_p99": v.get("proc_ms_p99")}
+            k: {
+                "state": v.body.get("state"),
+                "fps": v.body.get("fps"),
+                "proc_ms_p99": v.body.get("proc_ms_p99"),
+            }
             for k, v in state.health.items()
         },
-        "rows_written": (state.session or {}).get("rows_written", 0),
+        "rows_written": (state.session.body if state.session else {}).get("rows_written", 0),
+        "bad_messages": state.bad_messages,
         "folder": str(scratch) if keep is not None else None,
     }
     return summary

@@ -53,6 +53,8 @@ class CameraView:
     health: dict | None = None
     late: int = 0  # measurements that came after their epoch had been tracked
     last_late_event_s: float = 0.0
+    latency_ms: float | None = None  # capture to the hub, of the newest measurement
+    sigma_mm: float | None = None  # the worst axis of its newest pair's covariance
 
 
 @dataclass
@@ -83,6 +85,8 @@ class Hub:
         self.db = open_store(self.store_path)
         self.site_id = site_id_for(self.db, site)
         self.session_id, self.resumed = open_session(self.db, self.site_id, new=new_session)
+        self.started_s = float(self.db["sessions"].get(self.session_id)["started_s"])
+        self.monitored = {p.cone for p in site.pairs}
         self.recorder = Recorder(self.db, self.session_id)
         self.tracker = ConeTracker(site)
         self.latency_s = latency_s
@@ -209,6 +213,10 @@ class Hub:
             self.recorder.event(received_s, "camera", msg.name, f"camera {msg.name} is back")
         if msg.kind == "meas":
             view.last_meas_s = received_s
+            view.latency_ms = (received_s - body["t_s"]) * 1000.0
+            sigmas = [max(body_p["cov_m2"][i * 4] for i in range(3)) for body_p in body["pairs"]]
+            if sigmas:
+                view.sigma_mm = math.sqrt(max(sigmas)) * 1000.0
             for m in protocol.measurements(msg):
                 self.recorder.pair(m, seq, received_s)
                 if m.t_s <= self.horizon_s:
@@ -231,10 +239,14 @@ class Hub:
             view.last_heartbeat_s = received_s
             view.health = body
             self.recorder.health(body, received_s)
-            self._publish("health", msg.name, {**body, "hub_age_s": 0.0, "lost": False})
+            self._publish("health", msg.name, {**body, **self._seen_by_hub(view), "lost": False})
         else:
             self.cache[frames[0]] = frames
             self.pub.send_multipart(frames)
+
+    @staticmethod
+    def _seen_by_hub(view: CameraView) -> dict:
+        return {"hub_age_s": 0.0, "latency_ms": view.latency_ms, "sigma_mm": view.sigma_mm}
 
     def _decode_error(self, text: str, now: float) -> None:
         self.stats.decode_errors += 1
@@ -333,6 +345,20 @@ class Hub:
             "resumed": self.resumed,
             "recording": True,
             "t_s": now,
+            "started_s": self.started_s,
+            "site": self.site.name,
+            "cones": [
+                {
+                    "name": c.name,
+                    "d_max_m": c.d_max_m,
+                    "d_min_m": c.d_min_m,
+                    "s_m": c.s_m,
+                    "tolerance_m": c.tolerance_m,
+                    "monitored": c.name in self.monitored,
+                }
+                for c in self.site.cones
+            ],
+            "cameras": [c.id for c in self.site.cameras],
             "rows_written": self.recorder.written,
             "rows_pending": self.recorder.pending_rows,
             "rows_dropped": self.recorder.dropped,

@@ -1,0 +1,371 @@
+"""The operator console (console/app.py), driven by Textual's Pilot: against a real hub fed by
+real workers on rendered video; the hub killed and restarted under it; quitting it leaves the
+recording going; a fixed state drawn at 80x24 and 160x48 (snapshots) and read without colour;
+and the core modules never import Textual."""
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+import sqlite_utils
+
+from console.app import TopsideConsole
+from console.view import (
+    ConeGeometry,
+    ConeView,
+    HubClient,
+    LiveState,
+    bullseye,
+    cone_view,
+    vertical_bar,
+    words,
+)
+from db.site import parse_site
+from tests.test_live import free_port, live_site, spawn, wait_rows  # noqa: F401 (spawn: fixture)
+from worker import protocol
+from worker.sim.bundle import render_bundle
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def utc(monkeypatch):
+    """Times on the screen are local: the snapshots are taken in UTC wherever they run."""
+    monkeypatch.setenv("TZ", "UTC")
+    time.tzset()
+    yield
+    monkeypatch.undo()
+    time.tzset()
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("console") / "c2-p5"
+    return render_bundle("c2-p5", out, camera="thesis", duration_s=2.0)
+
+
+async def until(pilot, condition, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        await pilot.pause(0.2)
+        if condition():
+            return
+    raise AssertionError(f"not within {timeout_s} s: {what}")
+
+
+def panel(app: TopsideConsole, cone: str):
+    return app.query_one(f"#cone-{cone}")
+
+
+def health_states(app: TopsideConsole) -> dict[str, str]:
+    table = app.query_one("#health")
+    out = {}
+    for key in table.rows:
+        out[key.value] = str(table.get_cell(key, "state"))
+    return out
+
+
+# ---------------------------------------------------------------- live, all real
+
+
+def test_console_on_a_live_hub_then_the_hub_dies_and_returns(bundle, tmp_path, spawn):  # noqa: F811
+    site_path = live_site(bundle, tmp_path)
+    cams = [c.id for c in parse_site(site_path).cameras]
+    store = tmp_path / "store.sqlite"
+    publish = f"tcp://127.0.0.1:{free_port()}"
+    hub_args = ("hub", "--site", str(site_path), "--db", str(store), "--publish", publish)
+    hub = spawn(*hub_args)
+    for c in cams:
+        spawn("worker", "--camera", c, "--site", str(site_path), "--loop")
+
+    async def session() -> None:
+        app = TopsideConsole(publish)
+        async with app.run_test(size=(80, 24)) as pilot:
+            await until(
+                pilot,
+                lambda: (
+                    set(health_states(app).values()) == {"live"}
+                    and len(health_states(app)) == len(cams)
+                    and all(panel(app, c).view and panel(app, c).view.usable for c in "ABCD")
+                ),
+                40,
+                "every camera live and every cone with a position",
+            )
+            state = app.client.state.snapshot()
+            # Configuration 2 watches A and D; B and C follow from the rigid topside.
+            assert {panel(app, c).view.state for c in "BC"} == {"DERIVED"}
+            assert {panel(app, c).view.state for c in "AD"} <= {"BOTH PAIRS", "ONE PAIR"}
+            newest = state.cones["A"].body["offset_m"]
+            shown = panel(app, "A").view
+            assert abs(shown.dx_m - newest[0]) < 0.05 and abs(shown.dy_m - newest[1]) < 0.05
+            assert "● REC" in app.status_text and "session 1" in app.status_text
+            _side, fore = words(shown.dx_m, shown.dy_m)
+            assert fore in panel(app, "A").text  # the crew's words, e.g. "0.05 m astern"
+
+            # The hub dies: within a second the cones say STALE, then the hub is called silent.
+            hub.kill()
+            hub.wait(5)
+            await until(
+                pilot,
+                lambda: all(panel(app, c).view.state == "STALE" for c in "ABCD"),
+                2.0,
+                "every cone STALE after the hub died",
+            )
+            await until(
+                pilot, lambda: "HUB NOT RESPONDING" in app.status_text, 5, "hub called silent"
+            )
+            # It comes back on the same endpoint: the console reconnects by itself.
+            spawn(*hub_args)
+            await until(
+                pilot,
+                lambda: "● REC" in app.status_text and all(panel(app, c).view.usable for c in "AD"),
+                30,
+                "the console back on the restarted hub",
+            )
+            await pilot.press("q")
+
+    asyncio.run(session())
+    # Quitting the console never stops the recording.
+    before = sqlite_utils.Database(store)["cone_offsets"].count
+    assert wait_rows(store, "cone_offsets", before + 50, 20) >= before + 50
+
+
+# ---------------------------------------------------------------- a fixed state, drawn
+
+T0 = 1_800_000_000.0
+
+
+def cone_msg(name, dx, dy, dz, quality="fused", t_s=T0 - 0.05, cameras=("stern-a",)):
+    return protocol.encode(
+        "cone",
+        name,
+        {
+            "cone": name, "t_s": t_s, "frame": 100, "offset_m": [dx, dy, dz],
+            "sigma_m": [0.004, 0.006, 0.003], "quality": quality,
+            "heading_deg": 0.35, "tilt_deg": None, "clearance_m": dz - 1.0, "travel_m": dz,
+            "entered": dz - 1.0 <= 0, "cameras": list(cameras), "rejected": [],
+        },
+    )  # fmt: skip
+
+
+def health_msg(cam, state="live", seen=(1, 2), fps=29.8):
+    return protocol.encode(
+        "health",
+        cam,
+        {
+            "camera": cam, "seq": 7, "t_s": T0 - 0.2, "state": state,
+            "source": f"rtsp://10.0.0.{len(cam)}/stream", "fps": fps, "proc_ms_p50": 9.0,
+            "proc_ms_p99": 14.0, "frames": 9000, "dropped": 3, "bad_frames": 0,
+            "reconnects": 0, "last_frame_s": T0 - 0.25, "markers_seen": list(seen),
+            "markers_expected": [1, 2], "marker_px": {"1": 64.0, "2": 58.5}, "reproj_px": 0.21,
+            "last_error": None, "latency_ms": 41.0, "sigma_mm": 6.0, "lost": False,
+        },
+    )  # fmt: skip
+
+
+def session_msg():
+    return protocol.encode(
+        "session",
+        "current",
+        {
+            "session": 4, "recording": True, "t_s": T0, "started_s": T0 - 3723,
+            "rows_written": 123456, "store_bytes": 45_600_000, "decode_errors": 0,
+            "cones": [
+                {"name": n, "d_max_m": 1.2, "d_min_m": 0.4, "s_m": 1.0, "tolerance_m": 0.15,
+                 "monitored": n in "AD"}
+                for n in "ABCD"
+            ],
+        },
+    )  # fmt: skip
+
+
+def alarm_msg(alarm_id, priority, text, acked=False):
+    return protocol.encode(
+        "alarm",
+        alarm_id,
+        {"id": alarm_id, "priority": priority, "text": text, "state": "active",
+         "acked": acked, "raised_s": T0 - 65},
+    )  # fmt: skip
+
+
+def fixed_state() -> LiveState:
+    state = LiveState()
+    for frames in (
+        session_msg(),
+        cone_msg("A", 0.08, -0.03, 1.30, cameras=("stern-a", "drone-a")),
+        cone_msg("B", 0.31, 0.05, 1.32, quality="derived"),
+        cone_msg("C", -0.12, 0.41, 1.29, quality="derived"),
+        cone_msg("D", -0.02, 0.02, 0.95, quality="single", cameras=("drone-d1",)),
+        health_msg("stern-a"),
+        health_msg("drone-a"),
+        health_msg("drone-d1"),
+        health_msg("drone-d2", state="reconnecting", seen=(), fps=0.0),
+        alarm_msg("cam-drone-d2", 1, "camera drone-d2: stream lost 12 s ago"),
+        alarm_msg("pair-D2", 2, "cone D: one pair lost (drone-d2)", acked=True),
+    ):
+        state.take(frames, T0)
+    return state
+
+
+def fixed_app() -> TopsideConsole:
+    client = HubClient(f"tcp://127.0.0.1:{free_port()}", fixed_state(), clock=lambda: T0)
+    return TopsideConsole(client.endpoint, client=client, clock=lambda: T0)
+
+
+@pytest.mark.parametrize("size", [(80, 24), (160, 48)])
+def test_console_snapshot(snap_compare, size):
+    assert snap_compare(fixed_app(), terminal_size=size)
+
+
+def test_meaning_does_not_depend_on_colour(monkeypatch):
+    monkeypatch.setenv("NO_COLOR", "1")
+
+    async def go() -> None:
+        app = fixed_app()
+        async with app.run_test(size=(80, 24)) as pilot:
+            await pilot.pause(0.3)
+            assert app.no_color
+            a, b, d = panel(app, "A"), panel(app, "B"), panel(app, "D")
+            assert "IN ZONE" in a.text and a.has_class("inside")  # 0.085 m from set-down
+            assert "IN ZONE" not in b.text and "0.31 m to port" in b.text.replace("\n", " ")
+            assert "IN ZONE" in d.text and d.border_subtitle == "ONE PAIR"
+            assert "*UNACK HIGH" in app.alarms_text and "  ack  MED" in app.alarms_text
+            states = health_states(app)
+            assert states["drone-d2"] == "RECONNECTING" and states["stern-a"] == "live"
+            assert "1:02:03" in app.status_text and "45.6 MB" in app.status_text
+
+    asyncio.run(go())
+
+
+@pytest.mark.parametrize("size", [(20, 6), (300, 100)])
+def test_absurd_terminal_sizes_do_not_break_the_console(size):
+    async def go() -> None:
+        app = fixed_app()
+        async with app.run_test(size=size) as pilot:
+            await pilot.pause(0.3)
+            await pilot.resize_terminal(*reversed(size))
+            await pilot.pause(0.3)
+            assert app.is_running
+
+    asyncio.run(go())
+
+
+# ---------------------------------------------------------------- the drawing, in characters
+
+
+def test_bullseye_puts_port_left_and_astern_down():
+    geom = ConeGeometry("A", d_max_m=1.0, d_min_m=0.3, s_m=1.0, tolerance_m=0.15)
+    for dx, dy, side in ((0.6, 0.0, "left"), (-0.6, 0.0, "right"), (0.0, 0.6, "down")):
+        view = ConeView("A", "BOTH PAIRS", dx, dy, 1.0, 0.0, 1.0)
+        canvas, _ = bullseye(view, geom, None, 20, 10)
+        (row, col) = next(k for k, ch in canvas.text.items() if ch == "+")
+        if side == "left":
+            assert col < 9 and row in (4, 5)
+        elif side == "right":
+            assert col > 10 and row in (4, 5)
+        else:
+            assert row > 5 and col in (9, 10)
+
+
+def test_inside_the_tolerance_and_stale_after_a_second():
+    geom = ConeGeometry("A", tolerance_m=0.15)
+    state = LiveState()
+    state.take(session_msg(), T0)
+    state.take(cone_msg("A", 0.10, 0.10, 1.2, t_s=T0), T0)
+    assert cone_view(state, geom, T0 + 0.5).inside  # 0.141 m
+    assert cone_view(state, geom, T0 + 1.01).state == "STALE"
+    state.take(cone_msg("A", 0.12, 0.10, 1.2, t_s=T0 + 2), T0 + 2)
+    assert not cone_view(state, geom, T0 + 2).inside  # 0.156 m
+
+
+def test_a_cached_old_message_does_not_set_the_clock():
+    state = LiveState()
+    state.take(protocol.encode("session", "current", {"t_s": T0 - 600.0}), T0)  # from the cache
+    state.take(protocol.encode("session", "current", {"t_s": T0 + 0.98}), T0 + 1.0)
+    assert abs(state.clock_offset_s() - 0.02) < 1e-6
+    state.take(cone_msg("A", 0, 0, 1, t_s=T0 - 600.0), T0)
+    assert cone_view(state, ConeGeometry("A"), T0 + 1).state == "STALE"
+
+
+def test_the_vertical_bar_has_the_tip_above_the_entry_mark():
+    geom = ConeGeometry("A", s_m=1.0)
+    cells = vertical_bar(ConeView("A", "BOTH PAIRS", 0, 0, 2.5, 1.5, 2.5), geom, 9)
+    tip = next(i for i, (ch, _) in enumerate(cells) if "▼" in ch)
+    entry = next(i for i, (ch, _) in enumerate(cells) if "═" in ch)
+    assert tip < entry and entry == 6  # 3 m .. -1 m over 9 rows: 0 m at row 6
+
+
+def test_garbage_from_the_hub_is_counted_not_fatal():
+    state = LiveState()
+    state.take([b"cone.A", b"\xc1\xff"], T0)
+    state.take([b"cone.A", msgpack.packb({"v": 1, "t_s": T0})], T0)  # no offset
+    state.take([b"cone.A"], T0)
+    assert state.bad_messages == 3 and not state.cones
+
+
+# ---------------------------------------------------------------- the core stays headless
+
+
+def test_core_modules_do_not_import_textual():
+    core = [
+        "worker.geometry", "worker.pose", "worker.measure", "worker.run", "worker.protocol",
+        "console.cones", "console.filters", "console.rigid", "console.hub", "console.view",
+        "console.evaluate", "db.store", "db.record", "db.site",
+    ]  # fmt: skip
+    code = f"import sys; import {', '.join(core)}; print('textual' in sys.modules)"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False", "a core module imports textual"
+
+
+def test_console_refuses_without_a_terminal_and_says_what_to_do():
+    r = subprocess.run(
+        [sys.executable, "-m", "console.cli", "console"],
+        capture_output=True,
+        text=True,
+        stdin=subprocess.DEVNULL,
+        env={**os.environ, "TERM": "dumb"},
+    )
+    assert r.returncode == 2 and "--web PORT" in r.stderr
+
+
+def test_web_console_stays_on_this_box_unless_opened():
+    r = subprocess.run(
+        [sys.executable, "-m", "console.cli", "console", "--web", "8123", "--host", "0.0.0.0"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and "--open" in r.stderr
+
+
+def test_web_console_serves_the_app(tmp_path):
+    port = free_port()
+    p = subprocess.Popen(
+        [sys.executable, "-m", "console.cli", "console", "--web", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        import urllib.request
+
+        deadline = time.monotonic() + 20
+        page = ""
+        while time.monotonic() < deadline and not page:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2) as r:
+                    page = r.read().decode()
+            except OSError:
+                time.sleep(0.3)
+        assert "topside" in page
+    finally:
+        p.send_signal(signal.SIGINT)
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
