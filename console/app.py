@@ -10,7 +10,9 @@ whether or not anybody watches.
 
 from __future__ import annotations
 
+import getpass
 import math
+import socket
 import time
 from pathlib import Path
 from typing import ClassVar
@@ -31,11 +33,13 @@ from console.view import (
     bullseye,
     cone_view,
     heading,
+    request,
     vertical_bar,
     words,
 )
 
 REDRAW_S = 0.2
+SHELVE_S = 15 * 60.0
 COMPACT_WIDTH = 120  # narrower than this, or lower than COMPACT_HEIGHT: the compact layout
 COMPACT_HEIGHT = 40
 HEALTH_STALE_S = 1.5  # heartbeats come every 0.5 s
@@ -188,7 +192,9 @@ class TopsideConsole(App):
     """
     BINDINGS: ClassVar = [
         Binding("q", "quit", "quit (recording goes on)"),
-        Binding("a", "ack", "acknowledge alarm"),
+        Binding("a", "ack", "ack alarm"),
+        Binding("A", "ack_all", "ack all", show=False),
+        Binding("s", "shelve", "shelve 15 min", show=False),
         Binding("e", "export", "export session"),
         Binding("v", "view", "camera view"),
         Binding("n", "next_camera", "next camera"),
@@ -201,12 +207,15 @@ class TopsideConsole(App):
         client: HubClient | None = None,
         clock=time.time,
         export_dir: Path | None = None,
+        control: str | None = None,
     ):
         super().__init__()
         self.hub = hub
         self.client = client or HubClient(hub, clock=clock)
         self.clock = clock
         self.export_dir = export_dir or Path("exports")
+        self.control = control  # the hub's control endpoint; else what its session announces
+        self.operator = f"{getpass.getuser()}@{socket.gethostname()}"
         self.camera: str | None = None  # the selected camera (health table cursor)
         self.compact = True
         self.message = ""  # the last thing the console itself has to say (export, ack)
@@ -381,15 +390,27 @@ class TopsideConsole(App):
 
     def _alarms(self, state: LiveState, now: float) -> None:
         pane = self.query_one("#alarms", Static)
+        hub_now = now - state.clock_offset_s()
+        shelved = [
+            e for e in state.alarms.values() if (e.body.get("shelved_until_s") or 0) > hub_now
+        ]
         rows = sorted(
-            state.alarms.values(),
+            (e for e in state.alarms.values() if e not in shelved),
             key=lambda e: (int(e.body.get("priority", 9)), -float(e.body.get("raised_s", 0))),
         )
+        unacked = sum(1 for e in rows if not e.body.get("acked"))
+        head = f"alarms: {len(rows)} active, {unacked} unacknowledged" + (
+            f", {len(shelved)} shelved" if shelved else ""
+        )
         if not rows:
-            self.alarms_text = "alarms: none active"
+            self.alarms_text = "alarms: none active" + (
+                f" ({len(shelved)} shelved)" if shelved else ""
+            )
             pane.update(Text(self.alarms_text, style="dim"))
             return
+        room = max(1, pane.content_size.height)
         out = Text(no_wrap=True, overflow="ellipsis")
+        lines: list[tuple[str, str]] = []
         for e in rows:
             b = e.body
             acked = bool(b.get("acked"))
@@ -398,7 +419,13 @@ class TopsideConsole(App):
             since = time.strftime("%H:%M:%S", time.localtime(float(b.get("raised_s", now))))
             style = "" if acked else ("bold reverse red" if prio == "HIGH" else "bold")
             cleared = " (cleared)" if b.get("state") == "cleared" else ""
-            out.append(f"{mark} {prio} {since} {b.get('text', '')}{cleared}\n", style)
+            lines.append((f"{mark} {prio} {since} {b.get('text', '')}{cleared}", style))
+            if not self.compact and not acked and b.get("action"):
+                lines.append((f"        → {b['action']}", "italic"))
+        if len(lines) > room:
+            lines = [*lines[: room - 1], (f"… {head}", "dim")]
+        for i, (line, style) in enumerate(lines):
+            out.append(line + ("\n" if i < len(lines) - 1 else ""), style)
         self.alarms_text = out.plain
         pane.update(out)
 
@@ -438,13 +465,42 @@ class TopsideConsole(App):
         if self.camera in table.rows:
             table.move_cursor(row=table.get_row_index(self.camera))
 
+    def _top_alarm(self, unacked_only: bool) -> dict | None:
+        rows = [
+            e.body
+            for e in self.client.state.snapshot().alarms.values()
+            if not (unacked_only and e.body.get("acked"))
+        ]
+        rows.sort(key=lambda b: (int(b.get("priority", 9)), -float(b.get("raised_s", 0))))
+        return rows[0] if rows else None
+
     def action_ack(self) -> None:
-        state = self.client.state.snapshot()
-        unacked = [e for e in state.alarms.values() if not e.body.get("acked")]
-        if not unacked:
+        top = self._top_alarm(unacked_only=True)
+        if top is None:
             self.message = "no alarm to acknowledge"
             return
-        self.message = "acknowledging needs the hub's alarm channel (not in this build)"
+        self._control({"op": "ack", "alarm": str(top.get("id"))})
+
+    def action_ack_all(self) -> None:
+        self._control({"op": "ack", "alarm": "*"})
+
+    def action_shelve(self) -> None:
+        top = self._top_alarm(unacked_only=False)
+        if top is None or int(top.get("priority", 1)) <= 1:
+            self.message = "high-priority alarms are not shelved" if top else "no alarm"
+            return
+        self._control({"op": "shelve", "alarm": str(top.get("id")), "seconds": SHELVE_S})
+
+    @work(thread=True, group="control")
+    def _control(self, body: dict) -> None:
+        state = self.client.state.snapshot()
+        session = state.session.body if state.session else {}
+        endpoint = self.control or session.get("control")
+        if not endpoint:
+            self.message = "the hub has no control socket: alarms cannot be acknowledged here"
+            return
+        reply = request(str(endpoint), {**body, "operator": self.operator})
+        self.message = str(reply.get("text", ""))[:100]
 
     def action_export(self) -> None:
         state = self.client.state.snapshot()

@@ -340,6 +340,7 @@ def cmd_hub(args: argparse.Namespace) -> int:
         new_session=args.new_session,
         seconds=args.seconds,
         latency_s=args.latency_ms / 1000.0,
+        control=None if args.control == "none" else (args.control or ""),
     )
 
 
@@ -607,6 +608,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="ENDPOINT",
         help="also bind a subscriber here for workers that connect (worker --connect)",
+    )
+    hub.add_argument(
+        "--control",
+        metavar="ENDPOINT",
+        help="where consoles acknowledge and shelve alarms (default: the publish port + 1; "
+        "'none' for no control socket)",
     )
     hub.add_argument("--new-session", action="store_true", help="start a new session")
     hub.add_argument(

@@ -22,8 +22,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgpack
 import zmq
 
+from console import rules
+from console.alarms import Alarm, AlarmBook, Transition
 from console.cones import ConeState, ConeTracker, epochs
 from db.record import Recorder, open_session, site_id_for
 from db.site import Site, camera_endpoint
@@ -34,6 +37,9 @@ from worker.protocol import ProtocolError, WireMeasurement
 log = logging.getLogger("topside.hub")
 
 DEFAULT_PUBLISH = "tcp://127.0.0.1:5600"
+ALARMS_EVERY_S = 0.25
+IDS_RECENT_S = 1.5  # an unknown or duplicate id seen this recently is still in view
+MAX_REQUEST_BYTES = 4096
 LATENCY_S = 0.05  # wait this long past a capture time for the other cameras of its epoch
 STALE_S = 2.0  # no heartbeat for this long: the hub reports the camera lost
 FUTURE_S = 10.0  # a capture time this far ahead of the hub's clock is refused (a wrong clock)
@@ -53,6 +59,8 @@ class CameraView:
     health: dict | None = None
     late: int = 0  # measurements that came after their epoch had been tracked
     last_late_event_s: float = 0.0
+    unknown_ids: dict[int, float] = field(default_factory=dict)  # id -> when last in view
+    duplicate_ids: dict[int, float] = field(default_factory=dict)
     latency_ms: float | None = None  # capture to the hub, of the newest measurement
     sigma_mm: float | None = None  # the worst axis of its newest pair's covariance
 
@@ -74,6 +82,7 @@ class Hub:
         store: str | os.PathLike | None = None,
         *,
         publish: str = DEFAULT_PUBLISH,
+        control: str | None = "",
         connect: list[str] | None = None,
         bind: list[str] | None = None,
         new_session: bool = False,
@@ -119,6 +128,21 @@ class Hub:
         self.pub.setsockopt(zmq.XPUB_VERBOSE, 1)
         self.pub.setsockopt(zmq.SNDHWM, 10_000)
         self.pub.bind(publish)
+        if control == "":
+            control = control_for(publish)
+        self.control_endpoint = control
+        self.control = None
+        if control:
+            self.control = self.ctx.socket(zmq.REP)
+            self.control.setsockopt(zmq.LINGER, 0)
+            self.control.setsockopt(zmq.MAXMSGSIZE, MAX_REQUEST_BYTES)
+            self.control.bind(control)
+        self.alarms = AlarmBook(record=self._alarm_transition)
+        self.latest: dict[str, tuple[ConeState, float]] = {}  # cone -> (state, hub clock)
+        self.store_error: str | None = None
+        self.opened_s = time.time()
+        self._last_alarms_s = 0.0
+        self._last_alarm_publish_s = 0.0
         now = time.time()
         text = "hub resumed the session" if self.resumed else "hub started a new session"
         self.recorder.event(
@@ -132,6 +156,8 @@ class Hub:
         poller = zmq.Poller()
         poller.register(self.sub, zmq.POLLIN)
         poller.register(self.pub, zmq.POLLIN)
+        if self.control is not None:
+            poller.register(self.control, zmq.POLLIN)
         notifier = notify.Notifier()
         notifier.ready(f"recording session {self.session_id}")
         every_s = notify.watchdog_interval_s()
@@ -144,6 +170,8 @@ class Hub:
                     self._drain_sub()
                 if self.pub in events:
                     self._subscriptions()
+                if self.control is not None and self.control in events:
+                    self._control()
                 self.tick(time.time())
                 if time.monotonic() - last_watchdog > every_s:
                     last_watchdog = time.monotonic()
@@ -213,6 +241,10 @@ class Hub:
             self.recorder.event(received_s, "camera", msg.name, f"camera {msg.name} is back")
         if msg.kind == "meas":
             view.last_meas_s = received_s
+            for i in body.get("unknown_ids") or []:
+                view.unknown_ids[int(i)] = received_s
+            for i in body.get("duplicate_ids") or []:
+                view.duplicate_ids[int(i)] = received_s
             view.latency_ms = (received_s - body["t_s"]) * 1000.0
             sigmas = [max(body_p["cov_m2"][i * 4] for i in range(3)) for body_p in body["pairs"]]
             if sigmas:
@@ -282,11 +314,19 @@ class Hub:
                 self._publish("health", name, lost)
         if self.recorder.due():
             result = self.recorder.flush()
+            self.store_error = result.error
             if result.error:
                 self.stats.last_error = result.error
                 if now - self._last_error_log_s > ERROR_LOG_EVERY_S:
                     self._last_error_log_s = now
                     log.error("%s (%d rows kept in memory)", result.error, result.pending)
+        if now - self._last_alarms_s >= ALARMS_EVERY_S:
+            self._last_alarms_s = now
+            self.alarms.evaluate(self.conditions(now), now)
+            if now - self._last_alarm_publish_s >= SESSION_EVERY_S:
+                self._last_alarm_publish_s = now
+                for alarm in self.alarms.alarms.values():
+                    self._publish("alarm", alarm.id, alarm.body())
         if now - self._last_session_s >= SESSION_EVERY_S:
             self._last_session_s = now
             self._publish("session", "current", self.session_body(now))
@@ -324,12 +364,69 @@ class Hub:
                     )
                 states = []
             for state in states:
+                self.latest[state.cone] = (state, time.time())
                 out.append(state)
                 self.recorder.cone(state)
                 self._publish("cone", state.cone, cone_body(state))
         self.horizon_s = max(self.horizon_s, max(m.t_s for g in groups for m in g))
         self.stats.cone_states += len(out)
         return out
+
+    # ------------------------------------------------------------ alarms
+
+    def conditions(self, now: float) -> list[rules.Condition]:
+        """Every alarm rule over what the hub knows now."""
+        uptime = now - self.opened_s
+        out = []
+        for name, view in self.cameras.items():
+            silent = None if view.last_heartbeat_s is None else now - view.last_heartbeat_s
+            out += rules.camera_conditions(name, view.health, view.lost, silent, uptime)
+            recent = {i for i, t in view.unknown_ids.items() if now - t <= IDS_RECENT_S}
+            twice = {i for i, t in view.duplicate_ids.items() if now - t <= IDS_RECENT_S}
+            out += rules.id_conditions(name, recent, twice)
+        tolerance = {c.name: c.tolerance_m for c in self.site.cones}
+        for cone in sorted(self.monitored):
+            state, seen = self.latest.get(cone, (None, None))
+            age = None if seen is None else now - seen
+            out += rules.cone_conditions(cone, state, age, tolerance.get(cone, 0.15), uptime)
+        out += rules.system_conditions(self.store_error, self.recorder.dropped)
+        return out
+
+    def _alarm_transition(self, t: Transition, alarm: Alarm) -> None:
+        self.recorder.alarm(t)
+        body = alarm.body()
+        if t.what == "normal":
+            body = {**body, "state": "cleared", "acked": True}
+        self._publish("alarm", alarm.id, body)
+        if t.what == "raised":
+            log.warning("alarm %s: %s", alarm.id, alarm.text)
+
+    def _control(self) -> None:
+        """A console's request on the control socket: acknowledge or shelve an alarm."""
+        try:
+            frames = self.control.recv_multipart(zmq.NOBLOCK)
+        except zmq.Again:
+            return
+        reply = {"ok": False, "text": "bad request: expected one msgpack map with op"}
+        try:
+            req = msgpack.unpackb(frames[-1], raw=False, max_str_len=1024, max_map_len=16)
+            if isinstance(req, dict) and req.get("v") == protocol.SCHEMA_VERSION:
+                reply = self._request(req, time.time())
+        except Exception as exc:  # a garbage request never stops the hub
+            reply = {"ok": False, "text": f"bad request: {type(exc).__name__}"}
+        self.control.send(msgpack.packb({"v": protocol.SCHEMA_VERSION, **reply}))
+
+    def _request(self, req: dict, now: float) -> dict:
+        op, alarm = req.get("op"), str(req.get("alarm", ""))[:200]
+        operator = str(req.get("operator") or "console")[:64]
+        if op == "ack":
+            return {"ok": True, "text": self.alarms.ack(alarm, operator, now)}
+        if op == "shelve":
+            seconds = req.get("seconds")
+            if not isinstance(seconds, int | float) or not math.isfinite(seconds):
+                return {"ok": False, "text": "shelve needs seconds"}
+            return {"ok": True, "text": self.alarms.shelve(alarm, float(seconds), operator, now)}
+        return {"ok": False, "text": f"unknown op {str(op)[:40]!r} (ack, shelve)"}
 
     def session_body(self, now: float) -> dict:
         try:
@@ -359,6 +456,7 @@ class Hub:
                 for c in self.site.cones
             ],
             "cameras": [c.id for c in self.site.cameras],
+            "control": self.control_endpoint,
             "rows_written": self.recorder.written,
             "rows_pending": self.recorder.pending_rows,
             "rows_dropped": self.recorder.dropped,
@@ -387,7 +485,15 @@ class Hub:
         self.recorder.flush()
         self.sub.close(0)
         self.pub.close(0)
+        if self.control is not None:
+            self.control.close(0)
         self.db.conn.close()
+
+
+def control_for(publish: str) -> str | None:
+    """The control socket beside a publish endpoint: tcp://HOST:PORT -> tcp://HOST:PORT+1."""
+    head, _, port = publish.rpartition(":")
+    return f"{head}:{int(port) + 1}" if head.startswith("tcp://") and port.isdigit() else None
 
 
 def cone_body(s: ConeState) -> dict:

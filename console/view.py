@@ -443,3 +443,26 @@ class HubClient:
                     last_s = time.monotonic()
         finally:
             sock.close(0)
+
+
+def request(endpoint: str, body: dict, timeout_s: float = 2.0) -> dict:
+    """One request on the hub's control socket (acknowledge, shelve); a fresh REQ socket each
+    time, so a hub that never answers costs one timeout and leaves nothing stuck."""
+    import msgpack
+
+    sock = zmq.Context.instance().socket(zmq.REQ)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.RCVTIMEO, int(timeout_s * 1000))
+    sock.setsockopt(zmq.SNDTIMEO, int(timeout_s * 1000))
+    sock.setsockopt(zmq.MAXMSGSIZE, 64 * 1024)
+    try:
+        sock.connect(endpoint)
+        sock.send(msgpack.packb({"v": protocol.SCHEMA_VERSION, **body}))
+        reply = msgpack.unpackb(sock.recv(), raw=False)
+        return reply if isinstance(reply, dict) else {"ok": False, "text": "bad reply"}
+    except zmq.Again:
+        return {"ok": False, "text": f"the hub did not answer on {endpoint}"}
+    except Exception as exc:
+        return {"ok": False, "text": f"request failed: {type(exc).__name__}"}
+    finally:
+        sock.close(0)

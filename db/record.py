@@ -70,11 +70,15 @@ HEALTH_COLUMNS = (
     "frames", "dropped", "last_error", "body", "received_s",
 )  # fmt: skip
 EVENT_COLUMNS = ("session_id", "t_s", "kind", "source", "text", "data")
+ALARM_COLUMNS = (
+    "session_id", "t_s", "alarm", "what", "source", "operator", "text", "priority",
+)  # fmt: skip
 TABLES = {
     "pair_measurements": PAIR_COLUMNS,
     "cone_offsets": CONE_COLUMNS,
     "health_samples": HEALTH_COLUMNS,
     "events": EVENT_COLUMNS,
+    "alarm_log": ALARM_COLUMNS,
 }
 
 
@@ -132,6 +136,13 @@ class Recorder:
     def event(self, t_s: float, kind: str, source: str, text: str, data=None) -> None:
         payload = None if data is None else json.dumps(data, default=str)
         self._add("events", (self.session_id, t_s, kind, source, text, payload))
+
+    def alarm(self, t) -> None:
+        """One transition of an alarm (console.alarms.Transition)."""
+        self._add(
+            "alarm_log",
+            (self.session_id, t.t_s, t.alarm, t.what, t.source, t.operator, t.text, t.priority),
+        )
 
     @property
     def pending_rows(self) -> int:

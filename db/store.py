@@ -201,6 +201,25 @@ def m004_levers(db: sqlite_utils.Database) -> None:
     db["marker_pairs"].add_column("lever_y_m", float, not_null_default=0.0)
 
 
+@migrations()
+def m006_alarms(db: sqlite_utils.Database) -> None:
+    """Every transition of every alarm: raised, acknowledged (by whom), shelved, cleared."""
+    db["alarm_log"].create(
+        {
+            "session_id": int,
+            "t_s": float,
+            "alarm": str,
+            "what": str,
+            "source": str,
+            "operator": str,
+            "text": str,
+            "priority": int,
+        },
+        foreign_keys=[("session_id", "sessions", "id")],
+    )
+    db["alarm_log"].create_index(["session_id", "t_s"])
+
+
 def db_path(explicit: str | os.PathLike | None = None) -> Path:
     """The store named by --db, else $TOPSIDE_DB, else ./topside.sqlite."""
     return Path(explicit or os.environ.get(DB_ENV) or DEFAULT_DB)

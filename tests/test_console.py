@@ -63,6 +63,10 @@ def panel(app: TopsideConsole, cone: str):
     return app.query_one(f"#cone-{cone}")
 
 
+def alarm_line(app: TopsideConsole, text: str) -> str:
+    return next((line for line in app.alarms_text.splitlines() if text in line), "")
+
+
 def health_states(app: TopsideConsole) -> dict[str, str]:
     table = app.query_one("#health")
     out = {}
@@ -81,8 +85,7 @@ def test_console_on_a_live_hub_then_the_hub_dies_and_returns(bundle, tmp_path, s
     publish = f"tcp://127.0.0.1:{free_port()}"
     hub_args = ("hub", "--site", str(site_path), "--db", str(store), "--publish", publish)
     hub = spawn(*hub_args)
-    for c in cams:
-        spawn("worker", "--camera", c, "--site", str(site_path), "--loop")
+    workers = {c: spawn("worker", "--camera", c, "--site", str(site_path), "--loop") for c in cams}
 
     async def session() -> None:
         app = TopsideConsole(publish)
@@ -107,6 +110,34 @@ def test_console_on_a_live_hub_then_the_hub_dies_and_returns(bundle, tmp_path, s
             assert "● REC" in app.status_text and "session 1" in app.status_text
             _side, fore = words(shown.dx_m, shown.dy_m)
             assert fore in panel(app, "A").text  # the crew's words, e.g. "0.05 m astern"
+
+            # A worker killed: the hub raises the alarm, the operator acknowledges it.
+            assert "camera drone-a" not in app.alarms_text
+            workers["drone-a"].kill()
+            await until(
+                pilot,
+                lambda: alarm_line(app, "camera drone-a: no heartbeat").startswith("*UNACK HIGH"),
+                10,
+                "the lost camera's alarm",
+            )
+            await pilot.press("A")  # acknowledge all
+            await until(
+                pilot,
+                lambda: alarm_line(app, "camera drone-a: no heartbeat").startswith("  ack  HIGH"),
+                5,
+                "the alarm acknowledged",
+            )
+            workers["drone-a"] = spawn(
+                "worker", "--camera", "drone-a", "--site", str(site_path), "--loop"
+            )
+            await until(
+                pilot,
+                lambda: "camera drone-a" not in app.alarms_text,
+                15,
+                "the alarm gone once the camera is back (acknowledged, then cleared)",
+            )
+
+            await pilot.pause(0.6)  # the hub's recorder writes every 0.25 s; then kill -9
 
             # The hub dies: within a second the cones say STALE, then the hub is called silent.
             hub.kill()
@@ -134,6 +165,11 @@ def test_console_on_a_live_hub_then_the_hub_dies_and_returns(bundle, tmp_path, s
     # Quitting the console never stops the recording.
     before = sqlite_utils.Database(store)["cone_offsets"].count
     assert wait_rows(store, "cone_offsets", before + 50, 20) >= before + 50
+    log = list(
+        sqlite_utils.Database(store)["alarm_log"].rows_where("alarm = ?", ["camera-lost.drone-a"])
+    )
+    assert [r["what"] for r in log] == ["raised", "acknowledged", "cleared", "normal"]
+    assert "@" in log[1]["operator"]
 
 
 # ---------------------------------------------------------------- a fixed state, drawn

@@ -1,0 +1,164 @@
+"""Alarms in the manner of ISA-18.2: raised, acknowledged, cleared; shelving; on and off delays.
+
+A rule is a function of what the hub knows that returns the conditions that hold now, each with
+a stable id (`camera-lost.drone-a`), a priority, the text an operator reads and what to do. The
+`AlarmBook` turns conditions into alarms:
+
+    normal --(condition held on_delay_s)--> active, unacknowledged
+    active, unacknowledged --ack--> active, acknowledged
+    active --(condition gone off_delay_s)--> cleared (still unacknowledged: the operator must
+        see that it happened) --ack--> normal; an acknowledged alarm that clears goes to normal
+    any --shelve(seconds)--> shelved: not shown, not raised again, until the time is up
+
+The delays are the deadband in time: a flickering condition neither raises nor clears an alarm
+on every flicker. Every transition is handed to `record` (the hub writes it to the store and
+publishes it) with the time, the source and the operator's name where there is one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+HIGH, MEDIUM, LOW, INFO = 1, 2, 3, 4
+PRIORITY_WORDS = {HIGH: "high", MEDIUM: "medium", LOW: "low", INFO: "info"}
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One rule's finding: something is wrong now."""
+
+    id: str  # stable: the same fault keeps the same id
+    priority: int
+    text: str  # what is wrong, in the crew's words
+    action: str  # what to do
+    source: str  # camera, cone, pair, hub, ...
+    on_delay_s: float = 0.0  # must hold this long before it raises
+    off_delay_s: float = 2.0  # must be gone this long before it clears
+
+
+@dataclass
+class Alarm:
+    id: str
+    priority: int
+    text: str
+    action: str
+    source: str
+    raised_s: float
+    state: str = "active"  # active, cleared
+    acked: bool = False
+    acked_s: float | None = None
+    acked_by: str | None = None
+    cleared_s: float | None = None
+    shelved_until_s: float | None = None
+    off_delay_s: float = 2.0
+
+    def body(self) -> dict:
+        """As published: `alarm.ID` (docs/protocol.md)."""
+        return asdict(self)
+
+
+@dataclass
+class Transition:
+    t_s: float
+    alarm: str
+    what: str  # raised, acknowledged, cleared, normal, shelved, unshelved
+    source: str
+    operator: str | None
+    text: str
+    priority: int
+
+
+@dataclass
+class AlarmBook:
+    record: Callable[[Transition, Alarm], None] = lambda t, a: None
+    alarms: dict[str, Alarm] = field(default_factory=dict)
+    _pending_on: dict[str, float] = field(default_factory=dict)  # id -> since when it holds
+    _pending_off: dict[str, float] = field(default_factory=dict)  # id -> since when it is gone
+    _shelved: dict[str, float] = field(default_factory=dict)  # id -> until
+
+    def evaluate(self, conditions: list[Condition], now_s: float) -> None:
+        held = {c.id: c for c in conditions}
+        for alarm_id, until in list(self._shelved.items()):
+            if now_s >= until:
+                del self._shelved[alarm_id]
+                alarm = self.alarms.get(alarm_id)
+                if alarm is not None:
+                    alarm.shelved_until_s = None
+                    self._say(now_s, alarm, "unshelved", None)
+        for c in held.values():
+            self._pending_off.pop(c.id, None)
+            alarm = self.alarms.get(c.id)
+            if alarm is not None:
+                if alarm.state == "cleared":  # back before it was acknowledged
+                    alarm.state, alarm.cleared_s = "active", None
+                    alarm.text, alarm.priority = c.text, c.priority
+                    self._say(now_s, alarm, "raised", None)
+                elif alarm.text != c.text:
+                    alarm.text = c.text  # e.g. "lost 12 s ago": the text follows, no transition
+                alarm.off_delay_s = c.off_delay_s
+                continue
+            if c.id in self._shelved:
+                continue
+            since = self._pending_on.setdefault(c.id, now_s)
+            if now_s - since >= c.on_delay_s:
+                del self._pending_on[c.id]
+                alarm = Alarm(c.id, c.priority, c.text, c.action, c.source, now_s)
+                alarm.off_delay_s = c.off_delay_s
+                self.alarms[c.id] = alarm
+                self._say(now_s, alarm, "raised", None)
+        for alarm_id in [k for k in self._pending_on if k not in held]:
+            del self._pending_on[alarm_id]  # it did not hold long enough: never raised
+        for alarm_id, alarm in list(self.alarms.items()):
+            if alarm_id in held or alarm.state == "cleared":
+                continue
+            since = self._pending_off.setdefault(alarm_id, now_s)
+            if now_s - since >= alarm.off_delay_s:
+                del self._pending_off[alarm_id]
+                alarm.state, alarm.cleared_s = "cleared", now_s
+                self._say(now_s, alarm, "cleared", None)
+                if alarm.acked:
+                    self._normal(now_s, alarm)
+
+    def ack(self, alarm_id: str, operator: str, now_s: float) -> str:
+        """Acknowledges one alarm, or every unacknowledged one with "*"; returns what it did."""
+        targets = (
+            [a for a in self.alarms.values() if not a.acked]
+            if alarm_id == "*"
+            else [self.alarms[alarm_id]]
+            if alarm_id in self.alarms
+            else []
+        )
+        if not targets:
+            return f"no alarm {alarm_id} to acknowledge" if alarm_id != "*" else "none to ack"
+        for alarm in targets:
+            if alarm.acked:
+                continue
+            alarm.acked, alarm.acked_s, alarm.acked_by = True, now_s, operator
+            self._say(now_s, alarm, "acknowledged", operator)
+            if alarm.state == "cleared":
+                self._normal(now_s, alarm)
+        return f"acknowledged {len(targets)} alarm" + ("s" if len(targets) != 1 else "")
+
+    def shelve(self, alarm_id: str, seconds: float, operator: str, now_s: float) -> str:
+        alarm = self.alarms.get(alarm_id)
+        if alarm is None:
+            return f"no alarm {alarm_id} to shelve"
+        seconds = max(1.0, min(seconds, 8 * 3600.0))  # a shelf always ends, within a shift
+        self._shelved[alarm_id] = now_s + seconds
+        alarm.shelved_until_s = now_s + seconds
+        self._say(now_s, alarm, "shelved", operator)
+        return f"shelved {alarm_id} for {seconds:.0f} s"
+
+    def shown(self) -> list[Alarm]:
+        """The alarms an operator sees: not shelved; by priority, then newest first."""
+        out = [a for a in self.alarms.values() if a.id not in self._shelved]
+        return sorted(out, key=lambda a: (a.priority, -a.raised_s))
+
+    def _normal(self, now_s: float, alarm: Alarm) -> None:
+        self.alarms.pop(alarm.id, None)
+        self._say(now_s, alarm, "normal", None)
+
+    def _say(self, now_s: float, alarm: Alarm, what: str, operator: str | None) -> None:
+        t = Transition(now_s, alarm.id, what, alarm.source, operator, alarm.text, alarm.priority)
+        self.record(t, alarm)

@@ -1,0 +1,123 @@
+"""The alarm life cycle (console/alarms.py) and the rules (console/rules.py)."""
+
+import numpy as np
+
+from console.alarms import HIGH, MEDIUM, AlarmBook, Condition
+from console.cones import ConeState
+from console.rules import camera_conditions, cone_conditions, id_conditions
+
+
+def book():
+    log = []
+    return AlarmBook(record=lambda t, a: log.append((t.t_s, t.alarm, t.what, t.operator))), log
+
+
+def cond(on=0.0, off=2.0, text="camera x: stream stalled"):
+    return Condition("cam.x", HIGH, text, "check it", "x", on_delay_s=on, off_delay_s=off)
+
+
+def test_raised_acknowledged_cleared_and_back_to_normal():
+    b, log = book()
+    b.evaluate([cond()], 0.0)
+    assert b.alarms["cam.x"].state == "active" and not b.alarms["cam.x"].acked
+    assert b.ack("cam.x", "op@box", 1.0) == "acknowledged 1 alarm"
+    b.evaluate([], 2.0)
+    b.evaluate([], 4.5)  # gone for 2.5 s > off delay: cleared, and acknowledged: normal
+    assert "cam.x" not in b.alarms
+    assert [w for _, _, w, _ in log] == ["raised", "acknowledged", "cleared", "normal"]
+    assert log[1][3] == "op@box"
+
+
+def test_a_cleared_alarm_waits_for_its_acknowledgement():
+    b, log = book()
+    b.evaluate([cond()], 0.0)
+    b.evaluate([], 1.0)
+    b.evaluate([], 3.5)
+    assert b.alarms["cam.x"].state == "cleared"  # the operator must see that it happened
+    b.ack("cam.x", "op", 4.0)
+    assert "cam.x" not in b.alarms and log[-1][2] == "normal"
+
+
+def test_on_and_off_delays_stop_chatter():
+    b, log = book()
+    for k in range(20):  # flickers every 0.25 s, never holding 1 s
+        b.evaluate([cond(on=1.0)] if k % 2 == 0 else [], k * 0.25)
+    assert not log
+    b, log = book()
+    b.evaluate([cond(off=2.0)], 0.0)
+    for k in range(1, 20):  # gone for 0.25 s at a time only: stays raised, no new transitions
+        b.evaluate([cond(off=2.0)] if k % 2 == 0 else [], k * 0.25)
+    assert [w for _, _, w, _ in log] == ["raised"]
+
+
+def test_text_follows_the_condition_without_a_transition():
+    b, log = book()
+    b.evaluate([cond(text="no heartbeat for 3 s")], 0.0)
+    b.evaluate([cond(text="no heartbeat for 9 s")], 6.0)
+    assert b.alarms["cam.x"].text == "no heartbeat for 9 s" and len(log) == 1
+
+
+def test_shelving_hides_and_ends():
+    b, log = book()
+    b.evaluate([cond()], 0.0)
+    assert b.shelve("cam.x", 60.0, "op", 1.0).startswith("shelved")
+    assert b.shown() == []
+    b.evaluate([cond()], 30.0)
+    assert b.shown() == []
+    b.evaluate([cond()], 61.5)
+    assert [a.id for a in b.shown()] == ["cam.x"]
+    assert [w for _, _, w, _ in log] == ["raised", "shelved", "unshelved"]
+
+
+def test_ack_all_and_unknown_ids():
+    b, _ = book()
+    b.evaluate([cond(), Condition("m.1", MEDIUM, "t", "a", "x")], 0.0)
+    assert b.ack("*", "op", 1.0) == "acknowledged 2 alarms"
+    assert b.ack("nope", "op", 1.0) == "no alarm nope to acknowledge"
+
+
+def _state(dx, dy, dz, quality="fused", sigma=0.005):
+    return ConeState(0.0, 0, "A", np.array([dx, dy, dz]), np.eye(3) * sigma**2, quality, 1.0)
+
+
+def test_do_not_lower_names_the_cone_and_the_offset():
+    found = cone_conditions("B", _state(0.31, 0.0, 1.5), 0.1, 0.15, 60.0)
+    assert [c.text for c in found] == ["DO NOT LOWER: cone B 0.31 m to port, 0.00 m astern"]
+    assert cone_conditions("B", _state(0.31, 0.0, 2.5), 0.1, 0.15, 60.0) == []  # high enough
+    assert cone_conditions("B", _state(0.05, 0.0, 1.5), 0.1, 0.15, 60.0) == []  # inside
+
+
+def test_cone_lost_degraded_disputed_and_too_uncertain():
+    ids = lambda cs: {c.id.split(".")[0] for c in cs}  # noqa: E731
+    assert ids(cone_conditions("A", None, None, 0.15, 60.0)) == {"cone-lost"}
+    assert cone_conditions("A", None, None, 0.15, 2.0) == []  # just started
+    assert ids(cone_conditions("A", _state(0, 0, 3, "single"), 0.1, 0.15, 60)) == {"cone-degraded"}
+    assert ids(cone_conditions("A", _state(0, 0, 3, "disputed"), 0.1, 0.15, 60)) == {
+        "cone-disputed"
+    }
+    assert ids(cone_conditions("A", _state(0, 0, 3, sigma=0.2), 0.1, 0.15, 60)) == {"cone-accuracy"}
+
+
+def test_camera_rules_from_a_heartbeat():
+    live = {
+        "state": "live", "fps": 29.0, "markers_seen": [1], "markers_expected": [1, 2],
+        "frame_size": [1920, 1080], "calib_size": [1280, 720], "reproj_px": 3.5,
+    }  # fmt: skip
+    ids = {c.id for c in camera_conditions("c1", live, False, 0.2, 60.0)}
+    assert ids == {"marker-unseen.c1.2", "camera-size.c1", "reproj.c1"}
+    slow = {
+        **live,
+        "fps": 6.0,
+        "markers_seen": [1, 2],
+        "calib_size": [1920, 1080],
+        "reproj_px": 0.2,
+    }
+    assert [c.id for c in camera_conditions("c1", slow, False, 0.2, 60.0)] == ["camera-rate.c1"]
+    stalled = {**live, "state": "stalled", "last_error": "no frame for 2.0 s"}
+    (c,) = camera_conditions("c1", stalled, False, 0.2, 60.0)
+    assert c.id == "camera-stream.c1" and "no frame for 2.0 s" in c.text
+    (c,) = camera_conditions("c1", live, True, 7.0, 60.0)
+    assert c.id == "camera-lost.c1" and "7 s" in c.text
+    assert [c.id for c in id_conditions("c1", {40}, {3})] == [
+        "marker-unknown.c1.40", "marker-twice.c1.3",
+    ]  # fmt: skip
