@@ -192,6 +192,7 @@ class TopsideConsole(App):
     """
     BINDINGS: ClassVar = [
         Binding("q", "quit", "quit (recording goes on)"),
+        Binding("ctrl+c", "quit", "quit", show=False, priority=True),
         Binding("a", "ack", "ack alarm"),
         Binding("A", "ack_all", "ack all", show=False),
         Binding("s", "shelve", "shelve 15 min", show=False),
@@ -396,7 +397,11 @@ class TopsideConsole(App):
         ]
         rows = sorted(
             (e for e in state.alarms.values() if e not in shelved),
-            key=lambda e: (int(e.body.get("priority", 9)), -float(e.body.get("raised_s", 0))),
+            key=lambda e: (
+                e.body.get("state") == "cleared",
+                int(e.body.get("priority", 9)),
+                -float(e.body.get("raised_s", 0)),
+            ),
         )
         unacked = sum(1 for e in rows if not e.body.get("acked"))
         head = f"alarms: {len(rows)} active, {unacked} unacknowledged" + (

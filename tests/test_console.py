@@ -405,3 +405,57 @@ def test_web_console_serves_the_app(tmp_path):
             p.wait(10)
         except subprocess.TimeoutExpired:
             p.kill()
+
+
+# ---------------------------------------------------------------- under load
+
+
+def test_eight_cameras_at_30_hz_coalesce_to_the_newest_value():
+    """A publisher at the hub's rate for 8 cameras and 4 cones at 30 Hz: the console drains it
+    all and shows the last value sent, with nothing queued behind."""
+    import zmq
+
+    port = free_port()
+    pub = zmq.Context.instance().socket(zmq.PUB)
+    pub.setsockopt(zmq.LINGER, 0)
+    pub.bind(f"tcp://127.0.0.1:{port}")
+    cams = [f"cam-{i}" for i in range(8)]
+    sent = {"n": 0, "last_dx": None}
+
+    async def go() -> None:
+        app = TopsideConsole(f"tcp://127.0.0.1:{port}")
+        async with app.run_test(size=(160, 48)) as pilot:
+            await pilot.pause(0.5)  # the subscription reaches the publisher
+            start = time.time()
+            k = 0
+            while time.time() - start < 3.0:
+                now = time.time()
+                dx = 0.001 * k
+                for frames in (
+                    *(health_msg(c) for c in cams),
+                    *(cone_msg(n, dx, 0.0, 2.0, t_s=now) for n in "ABCD"),
+                    session_msg(),
+                ):
+                    pub.send_multipart(frames)
+                    sent["n"] += 1
+                sent["last_dx"] = dx
+                k += 1
+                await pilot.pause(1 / 30)
+            await until(
+                pilot,
+                lambda: (
+                    panel(app, "A").view is not None
+                    and abs(panel(app, "A").view.dx_m - sent["last_dx"]) < 1e-9
+                ),
+                2.0,
+                "the last value sent on the screen",
+            )
+            state = app.client.state.snapshot()
+            assert state.messages == sent["n"] and state.bad_messages == 0
+            assert len(state.health) == 8 and len(health_states(app)) == 8
+            assert len(state.cones) == 4  # one entry per topic: the newest, nothing queued
+
+    try:
+        asyncio.run(go())
+    finally:
+        pub.close(0)

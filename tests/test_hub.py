@@ -270,3 +270,54 @@ def test_a_worker_speaking_for_another_camera_or_from_the_future_is_refused(hub_
     hub_here.handle(wrong, t0)
     hub_here.handle(future, t0)
     assert hub_here.stats.decode_errors == 2 and hub_here.buffer == []
+
+
+def test_alarms_raised_acknowledged_over_the_control_socket_and_garbage_refused(hub_here):
+    """A camera whose heartbeats stop raises camera-lost; a console acknowledges it over the
+    control socket; the transitions land in alarm_log with the operator; garbage gets a reply
+    that says so, and the hub carries on."""
+    from console.view import request
+
+    hub = hub_here
+    t0 = time.time()
+    beat = {"camera": "cam1", "seq": 0, "t_s": t0, "state": "live", "fps": 30.0}
+    hub.handle(protocol.encode("health", "cam1", beat), t0)
+    hub.tick(t0 + 0.3)
+    hub.tick(t0 + 3.0)  # no heartbeat for 3 s: lost
+    hub.tick(t0 + 3.3)
+    assert hub.alarms.alarms["camera-lost.cam1"].priority == 1
+
+    def ask(body):
+        """The console's request, answered by the hub's loop step."""
+        import threading
+
+        out = {}
+        th = threading.Thread(target=lambda: out.update(r=request(hub.control_endpoint, body)))
+        th.start()
+        deadline = time.monotonic() + 3
+        while th.is_alive() and time.monotonic() < deadline:
+            if hub.control.poll(50):
+                hub._control()
+        th.join(1)
+        return out["r"]
+
+    reply = ask({"op": "ack", "alarm": "camera-lost.cam1", "operator": "anna@bridge"})
+    assert reply == {"v": 1, "ok": True, "text": "acknowledged 1 alarm"}
+    assert ask({"op": "explode"})["text"] == "unknown op 'explode' (ack, shelve)"
+    assert ask({"op": "shelve", "alarm": "camera-lost.cam1"}) == {
+        "v": 1, "ok": False, "text": "shelve needs seconds",
+    }  # fmt: skip
+    raw = zmq.Context.instance().socket(zmq.REQ)
+    raw.setsockopt(zmq.LINGER, 0)
+    raw.connect(hub.control_endpoint)
+    raw.send(b"\xc1 not msgpack")
+    assert hub.control.poll(2000)
+    hub._control()
+    assert raw.poll(2000)
+    assert msgpack.unpackb(raw.recv())["ok"] is False
+    raw.close(0)
+    hub.recorder.flush()
+    log = list(hub.db["alarm_log"].rows_where("alarm = ?", ["camera-lost.cam1"]))
+    assert [(r["what"], r["operator"]) for r in log] == [
+        ("raised", None), ("acknowledged", "anna@bridge"),
+    ]  # fmt: skip
