@@ -366,6 +366,18 @@ def cmd_console(args: argparse.Namespace) -> int:
     return run_console(args.hub, args.export_dir)
 
 
+def cmd_plan(args: argparse.Namespace) -> int:
+    from console.plan import PlanError, format_plan, relief_plan
+
+    try:
+        plan = relief_plan(args.config, args.hours, args.hover_min, args.transit_min,
+                           args.endurance_min)  # fmt: skip
+    except PlanError as exc:
+        raise UserError(str(exc)) from None
+    _emit(args, plan.to_json(), format_plan(plan))
+    return 0
+
+
 def cmd_marker_size(args: argparse.Namespace) -> int:
     from worker.geometry import marker_size_px
 
@@ -663,6 +675,34 @@ def build_parser() -> argparse.ArgumentParser:
         help="where the export key writes (default ./exports)",
     )
 
+    plan = add(
+        "plan",
+        cmd_plan,
+        "the drone relief plan: flights, operators, timetable (thesis 4.5.5)",
+        "Flights per drone position for an installation of H hours (thesis Table 4.4), the drone "
+        "operators (Table 4.5) and the relief timetable: when each drone takes off, is on station, "
+        "is relieved and lands, and when less than 10 min of its endurance remains.",
+    )
+    plan.add_argument("--config", type=int, required=True, choices=(1, 2), help="configuration")
+    plan.add_argument(
+        "--hours", type=_positive, required=True, help="length of the installation (hours)"
+    )
+    plan.add_argument(
+        "--hover-min", type=_positive, default=20.0, help="minutes on station (default 20)"
+    )
+    plan.add_argument(
+        "--transit-min",
+        type=_positive,
+        default=5.0,
+        help="minutes from take-off to the station (default 5)",
+    )
+    plan.add_argument(
+        "--endurance-min",
+        type=_positive,
+        default=35.0,
+        help="flight time of a battery (default 35: DJI M210 RTK)",
+    )
+
     ms = add(
         "marker-size",
         cmd_marker_size,
@@ -684,6 +724,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
+    except BrokenPipeError:  # `topside ... | head`: the reader has what it wanted
+        sys.stderr.close()
+        return 0
     except UserError as exc:
         print(f"topside {args.command}: {exc}", file=sys.stderr)
         return 2
@@ -701,8 +744,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
-    except BrokenPipeError:
-        return 0
 
 
 if __name__ == "__main__":
