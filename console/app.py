@@ -22,6 +22,7 @@ from textual import work
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
+from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, ProgressBar, Static
 
 from console.view import (
@@ -166,6 +167,36 @@ class ConePanel(Static):
         return lines
 
 
+class CheckScreen(ModalScreen):
+    """The readiness check (console/check.py) over what the console holds, once a second."""
+
+    DEFAULT_CSS = """
+    CheckScreen { align: center middle; }
+    #check { width: 90%; height: 90%; border: heavy $accent; background: $surface;
+             padding: 0 1; overflow-y: auto; }
+    """
+    BINDINGS: ClassVar = [
+        Binding("escape", "dismiss", "close"),
+        Binding("g", "dismiss", "close"),
+    ]
+
+    def compose(self) -> ComposeResult:
+        yield Static(id="check")
+
+    def on_mount(self) -> None:
+        self.query_one("#check").border_title = "readiness check: GO / NO-GO per cone"
+        self.set_interval(1.0, self.refresh_check)
+        self.refresh_check()
+
+    def refresh_check(self) -> None:
+        from console.check import format_readiness, readiness_of
+
+        app = self.app
+        result = readiness_of(app.client.state.snapshot(), app.clock())
+        self.text = "no session from the hub yet" if result is None else format_readiness(result)
+        self.query_one("#check", Static).update(Text(self.text))
+
+
 class TopsideConsole(App):
     """The operator console; `hub` is the hub's publish endpoint."""
 
@@ -197,6 +228,7 @@ class TopsideConsole(App):
         Binding("A", "ack_all", "ack all", show=False),
         Binding("s", "shelve", "shelve 15 min", show=False),
         Binding("e", "export", "export session"),
+        Binding("g", "check", "GO/NO-GO"),
         Binding("v", "view", "camera view"),
         Binding("n", "next_camera", "next camera"),
     ]
@@ -456,6 +488,9 @@ class TopsideConsole(App):
             self.query_one("#camera-image").image = image
 
     # ------------------------------------------------------------ actions
+
+    def action_check(self) -> None:
+        self.push_screen(CheckScreen())
 
     def action_view(self) -> None:
         self.screen.toggle_class("camera")

@@ -366,6 +366,27 @@ def cmd_console(args: argparse.Namespace) -> int:
     return run_console(args.hub, args.export_dir)
 
 
+def cmd_check(args: argparse.Namespace) -> int:
+    from console.check import format_readiness, readiness_of
+    from console.view import HubClient
+
+    client = HubClient(args.hub).start()
+    try:
+        deadline = time.monotonic() + args.seconds
+        while time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        client.stop()
+    result = readiness_of(client.state, time.time())
+    if result is None:
+        raise UserError(
+            f"nothing from the hub at {args.hub} in {args.seconds:g} s: start it "
+            "(systemctl start topside-hub) or name it with --hub"
+        )
+    _emit(args, result.to_json(), format_readiness(result))
+    return 0 if result.go else 1
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     from console.plan import PlanError, format_plan, relief_plan
 
@@ -673,6 +694,26 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=Path("exports"),
         help="where the export key writes (default ./exports)",
+    )
+
+    chk = add(
+        "check",
+        cmd_check,
+        "pre-installation readiness: GO or NO-GO per cone, with the reasons",
+        "Listens to the hub for a few seconds and checks every camera (source live at 10 Hz or "
+        "more, calibration present, matching the frames and younger than six months, every "
+        "expected marker in view and no unknown one, marker sizes and estimated accuracy at the "
+        "current range) and every pair, then says GO or NO-GO per cone with the reasons. Exits "
+        "0 when every cone is GO, 1 otherwise.",
+    )
+    chk.add_argument(
+        "--hub",
+        default="tcp://127.0.0.1:5600",
+        metavar="ENDPOINT",
+        help="the hub's publish endpoint (default tcp://127.0.0.1:5600)",
+    )
+    chk.add_argument(
+        "--seconds", type=_positive, default=3.0, help="how long to listen (default 3)"
     )
 
     plan = add(

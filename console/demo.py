@@ -8,6 +8,7 @@ operator quits it, Ctrl-C or --seconds. Every process it started is stopped on t
 
 from __future__ import annotations
 
+import datetime as dt
 import math
 import shutil
 import signal
@@ -43,8 +44,10 @@ def write_live_site(scenario: str, model_name: str, fps: float, folder: Path) ->
     model = CAMERA_MODELS[model_name]
     layout = spec.layout
     (folder / "calib").mkdir(parents=True, exist_ok=True)
-    for cam in layout.cameras:
-        calibration_for(model, cam).save(folder / "calib" / f"{cam.id}.json")
+    now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+    for cam in layout.cameras:  # calibrated today, as far as the readiness check is concerned
+        cal = replace(calibration_for(model, cam), calibrated_at=now)
+        cal.save(folder / "calib" / f"{cam.id}.json")
     path = folder / "site.toml"
     site = bundle_site(layout, f"demo {scenario}", path)
     epoch = time.time()

@@ -30,7 +30,7 @@ from console.alarms import Alarm, AlarmBook, Transition
 from console.cones import ConeState, ConeTracker, epochs
 from db.record import Recorder, open_session, site_id_for
 from db.site import Site, camera_endpoint
-from db.store import db_path, open_store
+from db.store import db_path, latest_calibration, open_store
 from worker import notify, protocol
 from worker.protocol import ProtocolError, WireMeasurement
 
@@ -96,6 +96,7 @@ class Hub:
         self.session_id, self.resumed = open_session(self.db, self.site_id, new=new_session)
         self.started_s = float(self.db["sessions"].get(self.session_id)["started_s"])
         self.monitored = {p.cone for p in site.pairs}
+        self.site_info = site_summary(site, self.db)
         self.recorder = Recorder(self.db, self.session_id)
         self.tracker = ConeTracker(site)
         self.latency_s = latency_s
@@ -443,19 +444,7 @@ class Hub:
             "recording": True,
             "t_s": now,
             "started_s": self.started_s,
-            "site": self.site.name,
-            "cones": [
-                {
-                    "name": c.name,
-                    "d_max_m": c.d_max_m,
-                    "d_min_m": c.d_min_m,
-                    "s_m": c.s_m,
-                    "tolerance_m": c.tolerance_m,
-                    "monitored": c.name in self.monitored,
-                }
-                for c in self.site.cones
-            ],
-            "cameras": [c.id for c in self.site.cameras],
+            **self.site_info,
             "control": self.control_endpoint,
             "rows_written": self.recorder.written,
             "rows_pending": self.recorder.pending_rows,
@@ -488,6 +477,35 @@ class Hub:
         if self.control is not None:
             self.control.close(0)
         self.db.conn.close()
+
+
+def site_summary(site: Site, db) -> dict:
+    """What a console needs of the site: the cones' geometry, the pairs and who watches them,
+    the cameras and the age and size of their stored calibrations (the readiness check)."""
+    monitored = {p.cone for p in site.pairs}
+    calibrations = {}
+    for cam in site.cameras:
+        cal = latest_calibration(db, cam.id)
+        calibrations[cam.id] = None if cal is None else {
+            "calibrated_at": cal.calibrated_at,
+            "width_px": cal.width_px,
+            "height_px": cal.height_px,
+        }  # fmt: skip
+    return {
+        "site": site.name,
+        "cones": [
+            {"name": c.name, "d_max_m": c.d_max_m, "d_min_m": c.d_min_m, "s_m": c.s_m,
+             "tolerance_m": c.tolerance_m, "monitored": c.name in monitored}
+            for c in site.cones
+        ],
+        "pairs": [
+            {"id": p.id, "cone": p.cone,
+             "cameras": [c.id for c in site.cameras if p.id in c.pairs]}
+            for p in site.pairs
+        ],
+        "cameras": [c.id for c in site.cameras],
+        "calibrations": calibrations,
+    }  # fmt: skip
 
 
 def control_for(publish: str) -> str | None:

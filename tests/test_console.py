@@ -4,6 +4,7 @@ recording going; a fixed state drawn at 80x24 and 160x48 (snapshots) and read wi
 and the core modules never import Textual."""
 
 import asyncio
+import json
 import os
 import signal
 import subprocess
@@ -110,6 +111,25 @@ def test_console_on_a_live_hub_then_the_hub_dies_and_returns(bundle, tmp_path, s
             assert "● REC" in app.status_text and "session 1" in app.status_text
             _side, fore = words(shown.dx_m, shown.dy_m)
             assert fore in panel(app, "A").text  # the crew's words, e.g. "0.05 m astern"
+
+            # The readiness check over the same hub: the bundle's calibrations carry no date.
+            r = subprocess.run(
+                [sys.executable, "-m", "console.cli", "check", "--hub", publish, "--seconds", "2",
+                 "--json"],
+                capture_output=True, text=True,
+            )  # fmt: skip
+            assert r.returncode == 1, r.stderr
+            verdict = json.loads(r.stdout)
+            assert set(verdict["cones"]) == {"A", "B", "C", "D"} and not verdict["go"]
+            assert any("calibration date unknown" in x for x in verdict["cones"]["A"]["reasons"])
+            await pilot.press("g")
+            await until(
+                pilot,
+                lambda: "calibration date unknown" in getattr(app.screen, "text", ""),
+                3,
+                "the check screen",
+            )
+            await pilot.press("escape")
 
             # A worker killed: the hub raises the alarm, the operator acknowledges it.
             assert "camera drone-a" not in app.alarms_text
