@@ -3,7 +3,8 @@
   ingest   a hub fed pre-encoded measurements of 8 cameras at N times their live rate
            (30 Hz): messages sent, rows recorded, how far behind the hub ended, its CPU
   latency  simulated workers at 30 fps, their hub and a subscriber: capture to the fused
-           cone offset at the subscriber, p50 / p99; each worker's rate
+           cone offset at the subscriber, p50 / p99, and where it goes (the worker to the
+           hub, the epoch's other cameras, the hub to the subscriber); each worker's rate
   memory   the same pipeline for --minutes: resident memory of the hub and of each worker,
            first minute against last
 
@@ -199,14 +200,21 @@ def stop_all(procs: dict[str, subprocess.Popen]) -> None:
 
 
 def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
+    """Capture to fused cone at a subscriber, and where the time goes. Per epoch (a cone state's
+    t_s is the capture time of the epoch's newest frame; also counted from its oldest, up to a
+    window earlier), from the hub's store: when the newest frame
+    reached the hub (the worker: the sim's render, the frame slot, the measurement, transport),
+    when the epoch's last frame reached it (its other cameras), and the subscriber's arrival
+    (the hub waiting for its cameras to move past the epoch, or its deadline; tracking; the
+    republishing)."""
     with tempfile.TemporaryDirectory(prefix="topside-latency-") as tmp:
         procs, publish = start_pipeline(Path(tmp), scenario, model, fps)
         sub = zmq.Context.instance().socket(zmq.SUB)
         sub.connect(publish)
-        for prefix in (b"cone.", b"health."):
+        for prefix in (b"cone.", b"health.", b"session."):
             sub.setsockopt(zmq.SUBSCRIBE, prefix)
         time.sleep(8.0)  # workers up, renderers warm
-        lat, health = [], {}
+        got, health, session = [], {}, {}
         t0 = time.time()
         while time.time() - t0 < seconds:
             if not sub.poll(100):
@@ -215,22 +223,67 @@ def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
             now = time.time()
             settled = now - t0 > 2.0  # the first are the hub's cached last values, old on purpose
             if msg.kind == "cone" and msg.body["quality"] != "derived" and settled:
-                lat.append(now - msg.body["t_s"])
+                got.append((now, msg.body))
             elif msg.kind == "health":
                 health[msg.name] = msg.body
+            elif msg.kind == "session":
+                session = msg.body
         sub.close(0)
         stop_all(procs)
-    a = np.array(lat) * 1000
+        frames = epoch_frames(Path(tmp) / "store.sqlite", [b for _, b in got])
+    total, oldest, worker, others, hub = [], [], [], [], []
+    for now, body in got:
+        total.append(now - body["t_s"])
+        rows = frames.get((body["t_s"], tuple(sorted(body["cameras"] + body["rejected"]))))
+        if not rows:
+            continue
+        newest = max(rows, key=lambda r: (r[0], -r[1]))  # (t_s, received_s)
+        last_in_s = max(r[1] for r in rows)
+        oldest.append(now - min(r[0] for r in rows))
+        worker.append(newest[1] - body["t_s"])
+        others.append(last_in_s - newest[1])
+        hub.append(now - last_in_s)
+
+    def pct(v: list[float], q: float) -> float:
+        return float(np.percentile(np.array(v) * 1000, q)) if v else math.nan
+
+    proc = {k: (v.get("proc_ms_p50"), v.get("proc_ms_p99")) for k, v in health.items()}
     return {
         "scenario": scenario,
         "model": model,
         "fps": fps,
-        "samples": len(a),
-        "latency_ms_p50": float(np.percentile(a, 50)) if a.size else math.nan,
-        "latency_ms_p99": float(np.percentile(a, 99)) if a.size else math.nan,
+        "samples": len(total),
+        "latency_ms_p50": pct(total, 50),
+        "latency_ms_p99": pct(total, 99),
+        "from_oldest_frame_ms": {"p50": pct(oldest, 50), "p99": pct(oldest, 99)},
+        "split_ms": {
+            name: {"p50": pct(v, 50), "p99": pct(v, 99)}
+            for name, v in (("worker", worker), ("other_cameras", others), ("hub", hub))
+        },
         "worker_fps": {k: v.get("fps") for k, v in health.items()},
+        "worker_proc_ms": proc,
         "dropped": {k: v.get("dropped") for k, v in health.items()},
+        "late": session.get("late"),
     }
+
+
+def epoch_frames(store: Path, states: list[dict]) -> dict:
+    """(t_s, cameras) of each cone state -> (t_s, received_s) of each camera's frame in it: the
+    camera's newest frame captured at or before the state's t_s."""
+    db = sqlite_utils.Database(store)
+    by_camera: dict[str, list[tuple[float, float]]] = {}
+    for r in db.query("select camera, t_s, received_s from pair_measurements order by t_s"):
+        by_camera.setdefault(r["camera"], []).append((r["t_s"], r["received_s"]))
+    out = {}
+    for b in states:
+        cams = tuple(sorted(b["cameras"] + b["rejected"]))
+        rows = []
+        for c in cams:
+            before = [r for r in by_camera.get(c, []) if r[0] <= b["t_s"]]
+            if before:
+                rows.append(before[-1])
+        out[(b["t_s"], cams)] = rows
+    return out
 
 
 def run_memory(scenario: str, model: str, fps: float, minutes: float) -> dict:
@@ -282,8 +335,26 @@ def main(argv: list[str] | None = None) -> int:
         r = result["latency"] = run_latency(args.scenario, args.model, args.fps, args.seconds)
         print(
             f"latency capture -> fused cone at a subscriber: p50 {r['latency_ms_p50']:.1f} ms, "
-            f"p99 {r['latency_ms_p99']:.1f} ms over {r['samples']} cone states; worker fps "
+            f"p99 {r['latency_ms_p99']:.1f} ms over {r['samples']} cone states (from the "
+            f"epoch's oldest frame: p50 {r['from_oldest_frame_ms']['p50']:.1f}, p99 "
+            f"{r['from_oldest_frame_ms']['p99']:.1f} ms); worker fps "
             + ", ".join(f"{k} {v}" for k, v in sorted(r["worker_fps"].items()))
+        )
+        print(
+            "  of it (p50 / p99 ms): newest frame at the hub "
+            + "; ".join(
+                f"{what} {r['split_ms'][key]['p50']:.1f} / {r['split_ms'][key]['p99']:.1f}"
+                for key, what in (
+                    ("worker", "(render, slot, measure, transport)"),
+                    ("other_cameras", "then the epoch's other frames"),
+                    ("hub", "then at the subscriber (hub wait, tracking, publish)"),
+                )
+            )
+        )
+        print(
+            "  worker measure ms p50 / p99: "
+            + ", ".join(f"{k} {a} / {b}" for k, (a, b) in sorted(r["worker_proc_ms"].items()))
+            + f"; dropped frames: {r['dropped']}; late measurements at the hub: {r['late']}"
         )
     if "memory" in sections:
         r = result["memory"] = run_memory(args.scenario, args.model, args.fps, args.minutes)

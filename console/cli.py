@@ -597,8 +597,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--latency-ms",
         type=_positive,
         default=50.0,
-        help="how long to wait past a capture time for the other cameras' frames of it "
-        "(default 50; raise it for a drone's radio link)",
+        help="at most how long to wait past a capture time for the other cameras' frames of "
+        "it; an epoch every live camera is past goes at once (default 50; raise it for a "
+        "drone's radio link)",
     )
     hub.add_argument("--seconds", type=_positive, help="stop after this long (tests, demos)")
 

@@ -7,8 +7,12 @@ republishes the state for any number of consoles.
 
 Recording never depends on a console: the hub runs headless (systemd/topside-hub.service) and a
 console that joins late gets the last message of every topic at once (a last-value cache on the
-XPUB socket). Measurements are tracked by capture time: the hub waits `latency_s` for the
-cameras of an epoch to arrive, then runs the epoch through console.cones.ConeTracker.
+XPUB socket). Measurements are tracked by capture time, an epoch (console.cones.epochs) at a
+time through console.cones.ConeTracker, as soon as no camera can add to it: every live camera
+(one that sent measurements in the last LIVE_S, or whose heartbeat says live) has delivered a
+frame of the epoch or one captured after it (a worker publishes its frames in capture order).
+A camera that is behind is waited for up to `latency_s` past the capture times; its frames
+after that are late.
 """
 
 from __future__ import annotations
@@ -34,7 +38,8 @@ from worker.protocol import ProtocolError, WireMeasurement
 log = logging.getLogger("topside.hub")
 
 DEFAULT_PUBLISH = "tcp://127.0.0.1:5600"
-LATENCY_S = 0.05  # wait this long past a capture time for the other cameras of its epoch
+LATENCY_S = 0.05  # wait at most this long past a capture time for the cameras of its epoch
+LIVE_S = 1.0  # a camera with measurements this recent is waited for; a silent one is not
 STALE_S = 2.0  # no heartbeat for this long: the hub reports the camera lost
 FUTURE_S = 10.0  # a capture time this far ahead of the hub's clock is refused (a wrong clock)
 SESSION_EVERY_S = 1.0
@@ -46,7 +51,8 @@ class CameraView:
     """What the hub knows of one worker."""
 
     last_heartbeat_s: float | None = None  # hub clock
-    last_meas_s: float | None = None
+    last_meas_s: float | None = None  # hub clock
+    last_capture_s: float | None = None  # capture time of its newest frame delivered
     last_seq: dict[str, int] = field(default_factory=dict)  # per kind
     lost_messages: int = 0
     lost: bool = False
@@ -209,6 +215,7 @@ class Hub:
             self.recorder.event(received_s, "camera", msg.name, f"camera {msg.name} is back")
         if msg.kind == "meas":
             view.last_meas_s = received_s
+            view.last_capture_s = float(body["t_s"])
             for m in protocol.measurements(msg):
                 self.recorder.pair(m, seq, received_s)
                 if m.t_s <= self.horizon_s:
@@ -216,14 +223,22 @@ class Hub:
                     view.late += 1
                     if received_s - view.last_late_event_s > ERROR_LOG_EVERY_S:
                         view.last_late_event_s = received_s
+                        age_s = received_s - m.t_s
+                        why = (
+                            f"later than the {self.latency_s * 1000:.0f} ms the hub waits: "
+                            "recorded, not tracked (raise hub --latency-ms, or check the link "
+                            "and clocks)"
+                            if age_s > self.latency_s
+                            else "after its epoch was tracked without it (the camera had sent "
+                            f"nothing for {LIVE_S:g} s, so it was not waited for): recorded, "
+                            "not tracked"
+                        )
                         self.recorder.event(
                             received_s,
                             "late",
                             msg.name,
                             f"camera {msg.name}: {view.late} measurements arrived "
-                            f"{received_s - m.t_s:.3f} s after capture, later than the "
-                            f"{self.latency_s * 1000:.0f} ms the hub waits: recorded, not "
-                            "tracked (raise hub --latency-ms, or check the link and clocks)",
+                            f"{age_s:.3f} s after capture, {why}",
                         )
                 else:
                     self.buffer.append((m, seq, received_s))
@@ -256,7 +271,7 @@ class Hub:
     def tick(self, now: float) -> list[ConeState]:
         """Tracks the epochs whose cameras have had time to arrive, watches the heartbeats,
         flushes the recorder when due."""
-        states = self._track(now - self.latency_s)
+        states = self._track(now)
         for name, view in self.cameras.items():
             if view.last_heartbeat_s is None or view.lost:
                 continue
@@ -280,22 +295,35 @@ class Hub:
             self._publish("session", "current", self.session_body(now))
         return states
 
-    def _track(self, horizon_s: float) -> list[ConeState]:
-        ready = [b for b in self.buffer if b[0].t_s <= horizon_s]
-        if not ready:
+    def _awaited(self, now: float) -> dict[str, float]:
+        """The cameras an epoch waits for, each with the capture time of its newest frame:
+        those that sent measurements in the last LIVE_S, and those whose last heartbeat says
+        live (a worker starting, or back). -inf for one without a fresh heartbeat or without
+        a frame yet: not known to be past anything, it is waited for until the deadline."""
+        out = {}
+        for name, view in self.cameras.items():
+            if view.lost:
+                continue
+            beat_s = view.last_heartbeat_s
+            fresh = beat_s is not None and now - beat_s <= STALE_S
+            delivering = view.last_meas_s is not None and now - view.last_meas_s <= LIVE_S
+            announced = fresh and (view.health or {}).get("state") == "live"
+            if not (delivering or announced):
+                continue
+            last_s = view.last_capture_s
+            out[name] = last_s if fresh and last_s is not None else -math.inf
+        return out
+
+    def _track(self, now: float) -> list[ConeState]:
+        if not self.buffer:
             return []
-        groups = list(epochs([m for m, _, _ in ready], self.window_s))
-        if groups[-1][0].t_s + self.window_s > horizon_s:
-            # The newest epoch may still be filling: the other cameras' frames of it were
-            # captured up to window_s later and have not had latency_s to arrive. Tracked
-            # now, each camera would be an epoch of its own and never checked against the
-            # others.
-            held = {id(m) for m in groups.pop()}
-        else:
-            held = set()
-        if not groups:
+        groups = list(epochs([m for m, _, _ in self.buffer], self.window_s))
+        n = closed_epochs(groups, self.window_s, now - self.latency_s, self._awaited(now))
+        if n == 0:
             return []
-        self.buffer = [b for b in self.buffer if b[0].t_s > horizon_s or id(b[0]) in held]
+        groups = groups[:n]
+        done = {id(m) for g in groups for m in g}
+        self.buffer = [b for b in self.buffer if id(b[0]) not in done]
         out: list[ConeState] = []
         for group in groups:
             try:
@@ -303,7 +331,6 @@ class Hub:
             except Exception as exc:  # a bug or a value nobody foresaw must not stop the hub
                 self.stats.tracking_errors += 1
                 self.stats.last_error = f"tracking failed: {exc!r}"[:500]
-                now = time.time()
                 if now - self._last_error_log_s > ERROR_LOG_EVERY_S:
                     self._last_error_log_s = now
                     self.recorder.event(now, "hub", "hub", self.stats.last_error)
@@ -362,6 +389,45 @@ class Hub:
         self.sub.close(0)
         self.pub.close(0)
         self.db.conn.close()
+
+
+def closed_epochs(
+    groups: list[list[WireMeasurement]],
+    window_s: float,
+    deadline_s: float,
+    live: dict[str, float],
+) -> int:
+    """How many of the epochs (in time order, as console.cones.epochs makes them) are final,
+    so they can be tracked now.
+
+    live: camera -> capture time of its newest frame delivered, for every camera waited for
+    (-inf for one not known to be live: it never counts). A camera's frames arrive
+    in capture order. One without a frame in an epoch can join it no more once it has
+    delivered a frame captured window_s or more after the epoch's start, or at or after the
+    start of the next epoch (begun by another camera's second frame). One with a frame in it
+    can add no second one, but its next frame would split the epoch if captured before the
+    epoch's newest frame: it counts once it has delivered one at or past that. An epoch is
+    final when every live camera counts, or when its capture times are past deadline_s (the
+    hub's clock less its latency): a camera that is behind is not waited for longer. Epochs
+    close in order: one that is open keeps the later ones open.
+    """
+    n = 0
+    for k, group in enumerate(groups):
+        start_s = group[0].t_s
+        next_s = groups[k + 1][0].t_s if k + 1 < len(groups) else math.inf
+        if start_s + window_s <= deadline_s or next_s <= deadline_s:
+            n += 1
+            continue
+        inside = {m.camera for m in group}
+        newest_s = max(m.t_s for m in group)
+        if all(
+            last_s >= newest_s if c in inside else last_s - start_s >= window_s or last_s >= next_s
+            for c, last_s in live.items()
+        ):
+            n += 1
+            continue
+        break
+    return n
 
 
 def cone_body(s: ConeState) -> dict:

@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 
 import msgpack
 import numpy as np
@@ -14,7 +15,8 @@ import pytest
 import sqlite_utils
 import zmq
 
-from console.hub import Hub
+from console.cones import epochs
+from console.hub import STALE_S, Hub, closed_epochs
 from db.site import parse_site
 from worker import protocol
 
@@ -146,6 +148,12 @@ def meas(cam: str, seq: int, t_s: float, offset) -> list[bytes]:
     return protocol.encode("meas", cam, body)
 
 
+def beat(cam: str, seq: int, t_s: float) -> list[bytes]:
+    """A worker's heartbeat: the hub waits for a camera only while it is known to be live."""
+    body = {"camera": cam, "seq": seq, "t_s": t_s, "state": "live", "fps": 30.0}
+    return protocol.encode("health", cam, body)
+
+
 def rows(store, table: str) -> list[dict]:
     return list(sqlite_utils.Database(store)[table].rows)
 
@@ -214,6 +222,69 @@ def test_a_late_console_gets_the_current_state_at_once_and_the_session_resumes(s
     fresh.close()
 
 
+def cone_states(console: zmq.Socket, n: int) -> list[dict]:
+    """The next n cone states at a console; fails if they do not come."""
+    out = []
+    while len(out) < n:
+        try:
+            out.append(protocol.decode(console.recv_multipart()).body)
+        except zmq.Again:
+            pytest.fail(f"{len(out)} of {n} cone states came: {[b['t_s'] for b in out]}")
+    return out
+
+
+def test_an_epoch_closes_once_every_live_camera_is_past_it_and_waits_for_one_behind(setup):
+    """The hub's deadline is a minute here, so every state that comes was closed early: when
+    each camera had delivered its frame of the epoch and a later one. A camera that is live but
+    behind is waited for (its frames join their epochs, none is late); one that went silent is
+    not, once it is lost (no heartbeat for STALE_S): the epochs close without it."""
+    site, store, pubs, publish = setup
+    hub = start(site, store, publish, "--latency-ms", "60000")
+    console = subscriber(publish, b"cone.")
+    time.sleep(0.5)  # the subscription reached the hub
+    t0 = time.time()
+    t = [t0 + k / 30 for k in range(200)]
+    sent = 0
+
+    def send(cam: str, k: int) -> None:
+        nonlocal sent
+        pubs[cam].send_multipart(beat(cam, k, time.time()))
+        lag = 0.005 if cam == "cam2" else 0.0
+        pubs[cam].send_multipart(meas(cam, k, t[k] + lag, (0.1, -0.2, 1.5)))
+        sent += 1
+
+    # Both cameras on time: epoch k closes when both have sent frame k + 1.
+    for k in range(6):
+        send("cam1", k)
+        send("cam2", k)
+        time.sleep(1 / 30)
+    on_time = cone_states(console, 5)
+    assert [b["t_s"] for b in on_time] == [t[k] + 0.005 for k in range(5)]
+    assert all(b["cameras"] == ["cam1", "cam2"] for b in on_time)
+
+    # cam2 falls 100 ms behind, still live: its frames 6 to 11 come with cam1's 9 to 14.
+    for k in range(6, 15):
+        send("cam1", k)
+        if k >= 9:
+            send("cam2", k - 3)
+        time.sleep(1 / 30)
+    behind = cone_states(console, 7)  # epochs 5 to 11
+    assert [b["t_s"] for b in behind] == [t[k] + 0.005 for k in range(5, 12)]
+    assert all(b["cameras"] == ["cam1", "cam2"] for b in behind)
+
+    # cam2 goes silent: cam1's epochs wait until it is lost, then close on their own.
+    for k in range(15, 15 + round(30 * (STALE_S + 0.5))):
+        send("cam1", k)
+        time.sleep(1 / 30)
+    alone = cone_states(console, 3)  # epochs 12 to 14 had cam2's last frames before them
+    assert [b["t_s"] for b in alone] == [t[k] for k in range(12, 15)]
+    assert all(b["cameras"] == ["cam1"] for b in alone)
+    console.close(0)
+    stop(hub)
+    assert len(rows(store, "pair_measurements")) == sent
+    assert not [e for e in rows(store, "events") if e["kind"] == "late"]
+
+
 # ---------------------------------------------------------------- in process, a simulated clock
 
 
@@ -230,36 +301,106 @@ def hub_here(tmp_path):
 
 
 def feed(hub, messages, until_s, tick_s=0.01):
-    """messages: (arrival time, frames). Ticks every tick_s like the hub's loop; the states."""
+    """messages: (arrival time, frames). Ticks every tick_s like the hub's loop; the states,
+    each with the hub's time when it was tracked."""
     messages = sorted(messages, key=lambda m: m[0])
     now, i, states = messages[0][0], 0, []
     while now < until_s:
         while i < len(messages) and messages[i][0] <= now:
             hub.handle(messages[i][1], messages[i][0])
             i += 1
-        states += hub.tick(now)
+        states += [(now, s) for s in hub.tick(now)]
         now += tick_s
     return states
 
 
+def two_cameras(t0: float, n: int, bias_m: float = 0.0, cam2_delay_s: float = 0.005, n2=None):
+    """cam1's n frames at 30 fps; cam2 captures 15 ms after it (n2 frames, default n); each
+    frame arrives 5 ms after capture (cam2's after cam2_delay_s)."""
+    msgs = []
+    for k in range(n):
+        t1, t2 = t0 + k / 30, t0 + k / 30 + 0.015
+        msgs.append((t1 + 0.005, meas("cam1", k, t1, [0.1, 0.2, 1.0])))
+        if k < (n if n2 is None else n2):
+            msgs.append((t2 + cam2_delay_s, meas("cam2", k, t2, [0.1, 0.2, 1.0 + bias_m])))
+    return msgs
+
+
+def heartbeats(t0: float, until_s: float) -> list:
+    n = int((until_s - t0) / 0.5) + 1
+    return [
+        (t0 + j * 0.5, beat(cam, j, t0 + j * 0.5)) for j in range(n) for cam in ("cam1", "cam2")
+    ]
+
+
+@pytest.mark.parametrize("live", [False, True])
 @pytest.mark.parametrize("bias_m, quality", [(0.0, "fused"), (0.2, "disputed")])
 def test_cameras_that_do_not_capture_together_are_checked_against_each_other(
-    hub_here, bias_m, quality
+    hub_here, bias_m, quality, live
 ):
     """cam2 captures 15 ms after cam1. The hub tracked each camera's frame as soon as it was
     ready, so every epoch held one camera and a camera 0.2 m off was never compared with the
     other (the filter followed whichever came first, called fused). The newest epoch waits
-    until its window has passed."""
+    until its window has passed; with heartbeats (the cameras are known to be live) until both
+    cameras are past it."""
     t0 = 1000.0
-    msgs = []
-    for k in range(60):
-        t1, t2 = t0 + k / 30, t0 + k / 30 + 0.015
-        msgs.append((t1 + 0.005, meas("cam1", k, t1, [0.1, 0.2, 1.0])))
-        msgs.append((t2 + 0.005, meas("cam2", k, t2, [0.1, 0.2, 1.0 + bias_m])))
-    states = [s for s in feed(hub_here, msgs, t0 + 2.5) if s.cone == "A"]
+    msgs = two_cameras(t0, 60, bias_m) + (heartbeats(t0, t0 + 2.5) if live else [])
+    states = [s for _, s in feed(hub_here, msgs, t0 + 2.5) if s.cone == "A"]
     assert len(states) == 60 and hub_here.stats.late == 0
     assert all(s.cameras == ("cam1", "cam2") for s in states)
     assert all(s.quality == quality for s in states[5:]), {s.quality for s in states}
+
+
+@pytest.mark.parametrize("live", [False, True])
+def test_an_epoch_of_live_cameras_closes_when_both_are_past_it_not_at_the_deadline(hub_here, live):
+    """Epoch k is cam1's frame k and cam2's 15 ms later. With heartbeats it closes when cam1's
+    frame k + 1 arrives, 23 ms after cam2's capture (plus a tick); without, at the deadline:
+    its window (1/30 s) and the latency (50 ms) past cam1's capture, 68 ms after cam2's."""
+    t0 = 1000.0
+    msgs = two_cameras(t0, 60) + (heartbeats(t0, t0 + 2.5) if live else [])
+    tracked = [(now, s) for now, s in feed(hub_here, msgs, t0 + 2.5) if s.cone == "A"]
+    assert len(tracked) == 60
+    waited_s = [now - s.t_s for now, s in tracked[:-1]]  # the last: no frame k + 1 comes
+    if live:
+        assert max(waited_s) < 0.0233 + 0.0101
+    else:
+        assert min(waited_s) > 0.0683 - 1e-9
+
+
+def test_a_live_camera_later_than_the_latency_is_not_waited_for(hub_here):
+    """cam2's frames arrive 200 ms after capture, its heartbeats on time: cam1's epochs are
+    tracked at the deadline without it, and cam2's frames are recorded, counted late, said.
+    (cam2 stops first: its last frames would come after all of cam1's.)"""
+    t0 = 1000.0
+    msgs = two_cameras(t0, 60, cam2_delay_s=0.2, n2=50) + heartbeats(t0, t0 + 2.5)
+    states = [s for _, s in feed(hub_here, msgs, t0 + 2.5) if s.cone == "A"]
+    assert len(states) == 60 and all(s.cameras == ("cam1",) for s in states)
+    assert hub_here.stats.late == 50
+    hub_here.recorder.flush()
+    (late,) = [e for e in hub_here.db["events"].rows if e["kind"] == "late"]
+    assert "cam2" in late["text"] and "later than the 50 ms the hub waits" in late["text"]
+
+
+def frames(*cam_t: tuple[str, float]) -> list:
+    return [SimpleNamespace(camera=c, t_s=t) for c, t in cam_t]
+
+
+def test_a_camera_faster_than_the_window_could_split_an_epoch_so_it_is_waited_for():
+    """camA at 60 fps, camB at 0.030 s: the epoch {A 0.000, B 0.030} is final only once A has
+    delivered a frame at or past 0.030; A's frame at 0.0167 splits it instead (a camera's
+    second frame starts the next epoch), and then B's 0.030 cannot join the first any more."""
+    w = 1 / 30
+    before = list(epochs(frames(("camA", 0.0), ("camB", 0.030)), w))
+    assert len(before) == 1
+    assert closed_epochs(before, w, -1.0, {"camA": 0.0, "camB": 0.030}) == 0
+    after = list(epochs(frames(("camA", 0.0), ("camB", 0.030), ("camA", 0.0167)), w))
+    assert [len(g) for g in after] == [1, 2]
+    assert closed_epochs(after, w, -1.0, {"camA": 0.0167, "camB": 0.030}) == 1
+    assert closed_epochs(after, w, -1.0, {"camA": 0.031, "camB": 0.030}) == 2
+    # A camera delivering but not known to be live counts only at the deadline.
+    live = {"camA": 0.031, "camB": 0.030, "camC": -np.inf}
+    assert closed_epochs(after, w, -1.0, live) == 0
+    assert closed_epochs(after, w, 0.0167 + w, live) == 2
 
 
 def test_a_worker_speaking_for_another_camera_or_from_the_future_is_refused(hub_here):
