@@ -68,14 +68,21 @@ class AxisStats:
 
 
 def axis_stats(
-    group: str, axis: str, measured: dict[int, float], truth: dict[int, float]
+    group: str,
+    axis: str,
+    measured: dict[int, float],
+    truth: dict[int, float],
+    angle_deg: bool = False,
 ) -> AxisStats:
-    """e_MAE, |e|_MAX, sigma_e (N-1), mu_e (thesis eqs 5.3-5.6), p95 |e|, availability, lag."""
+    """e_MAE, |e|_MAX, sigma_e (N-1), mu_e (thesis eqs 5.3-5.6), p95 |e|, availability, lag.
+    angle_deg: the values are angles in degrees, their errors taken the short way round."""
     frames = sorted(f for f in measured if f in truth)
     if not frames:
         nan = math.nan
         return AxisStats(group, axis, 0, nan, nan, nan, nan, nan, 0.0, 0)
-    e = np.array([measured[f] - truth[f] for f in frames])
+    e = _error(
+        np.array([measured[f] for f in frames]), np.array([truth[f] for f in frames]), angle_deg
+    )
     a = np.abs(e)
     return AxisStats(
         group=group,
@@ -87,11 +94,16 @@ def axis_stats(
         mu_m=float(e.mean()),
         p95_m=float(np.percentile(a, 95)),
         avail_pct=100.0 * len(frames) / len(truth),
-        lag_frames=lag_frames(measured, truth),
+        lag_frames=lag_frames(measured, truth, angle_deg),
     )
 
 
-def lag_frames(measured: dict[int, float], truth: dict[int, float]) -> int:
+def _error(measured: np.ndarray, truth: np.ndarray, angle_deg: bool) -> np.ndarray:
+    e = measured - truth
+    return (e + 180.0) % 360.0 - 180.0 if angle_deg else e  # 359 against 1 is -2, not 358
+
+
+def lag_frames(measured: dict[int, float], truth: dict[int, float], angle_deg: bool = False) -> int:
     """The shift k (frames) for which measured(f) best follows truth(f - k): the k with the least
     spread of the error, so that a constant bias is not mistaken for a delay. 0 when the truth
     does not move enough to tell.
@@ -101,9 +113,10 @@ def lag_frames(measured: dict[int, float], truth: dict[int, float]) -> int:
         return 0
     spreads: dict[int, float] = {}
     for k in range(-MAX_LAG_FRAMES, MAX_LAG_FRAMES + 1):
-        e = [v - truth[f - k] for f, v in measured.items() if f - k in truth]
-        if len(e) >= max(3, len(measured) // 2):
-            spreads[k] = float(np.std(e))
+        pairs = [(v, truth[f - k]) for f, v in measured.items() if f - k in truth]
+        if len(pairs) >= max(3, len(measured) // 2):
+            m, t = np.array(pairs).T
+            spreads[k] = float(np.std(_error(m, t, angle_deg)))
     if not spreads:
         return 0
     best_k = min(spreads, key=lambda k: (spreads[k], abs(k)))
@@ -379,7 +392,7 @@ def evaluate_cones(
         derived_stats += stats(f"cone {cone} derived", derived[cone], cone)
     heading_stats = None
     if heading_truth and heading:
-        heading_stats = axis_stats("heading (deg)", "yaw", heading, heading_truth)
+        heading_stats = axis_stats("heading (deg)", "yaw", heading, heading_truth, angle_deg=True)
     visible = (
         visible_availability(_pairs_beside(cones_path), visibility_path)
         if visibility_path is not None and visibility_path.is_file()

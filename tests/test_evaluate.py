@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from console.evaluate import OFFSET_COLUMNS, EvalError, axis_stats, evaluate
+from console.cones import CONE_COLUMNS
+from console.evaluate import OFFSET_COLUMNS, EvalError, axis_stats, evaluate, evaluate_cones
 from console.replay import measurement_row
 from worker.geometry import yaw_matrix
 from worker.measure import PairMeasurement
@@ -78,6 +79,33 @@ def test_lag_is_found_in_frames():
     late = {f: truth[f - 4] for f in range(4, 200)}
     assert axis_stats("g", "x", late, truth).lag_frames == 4
     assert axis_stats("g", "x", dict(truth), truth).lag_frames == 0
+
+
+def test_a_heading_error_is_taken_the_short_way_round(tmp_path):
+    """The topside's heading swings across +-180 degrees; the tracker is 0.2 degrees ahead of
+    the truth throughout. 179.9 against -179.9 is an error of -0.2, not 359.8."""
+    frames = range(60)
+    truth_deg = {f: 179.9 if f % 3 else -179.9 for f in frames}
+    measured_deg = {f: (t + 180.2) % 360 - 180 for f, t in truth_deg.items()}
+    assert any(abs(measured_deg[f] - truth_deg[f]) > 300 for f in frames)  # it does wrap
+    with (tmp_path / "truth.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "frame", "cone", "dx_m", "dy_m", "dz_m", "heading_deg"])
+        for f in frames:
+            w.writerow([f / 30, f, "A", *truth_xyz(f), truth_deg[f]])
+    with (tmp_path / "cones.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=CONE_COLUMNS, restval="")
+        w.writeheader()
+        for f in frames:
+            dx, dy, dz = truth_xyz(f)
+            w.writerow(
+                {"t_s": f / 30, "frame": f, "cone": "A", "dx_m": dx, "dy_m": dy, "dz_m": dz,
+                 "heading_deg": measured_deg[f], "quality": "single"}
+            )  # fmt: skip
+    h = evaluate_cones(tmp_path / "cones.csv", tmp_path / "truth.csv").heading
+    assert h.n == 60 and h.lag_frames == 0
+    assert (h.mae_m, h.max_m, h.mu_m) == pytest.approx((0.2, 0.2, 0.2), abs=1e-9)
+    assert h.sigma_m == pytest.approx(0.0, abs=1e-9)
 
 
 def test_two_perpendicular_cameras_fuse_into_vessel_axes(tmp_path):
