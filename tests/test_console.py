@@ -132,7 +132,7 @@ def test_console_on_a_live_hub_then_the_hub_dies_and_returns(bundle, tmp_path, s
             await pilot.press("escape")
 
             # A worker killed: the hub raises the alarm, the operator acknowledges it.
-            assert "camera drone-a" not in app.alarms_text
+            assert "camera-lost.drone-a" not in app.client.state.snapshot().alarms
             workers["drone-a"].kill()
             await until(
                 pilot,
@@ -152,7 +152,7 @@ def test_console_on_a_live_hub_then_the_hub_dies_and_returns(bundle, tmp_path, s
             )
             await until(
                 pilot,
-                lambda: "camera drone-a" not in app.alarms_text,
+                lambda: "camera-lost.drone-a" not in app.client.state.snapshot().alarms,
                 15,
                 "the alarm gone once the camera is back (acknowledged, then cleared)",
             )
