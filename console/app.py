@@ -66,6 +66,23 @@ def _short(source: str, width: int = 20) -> str:
     return source if len(source) <= width else source[: width - 1] + "…"
 
 
+def _flight(timer: dict | None, drone: bool, hub_now_s: float) -> str:
+    """A drone's flight time left, mm:ss, counted on from the hub's last word; '-' for a fixed
+    camera, 'ground' for a drone not on station."""
+    if not drone:
+        return "-"
+    if not timer:
+        return "ground"
+    left_s = float(timer["flight_min"]) * 60.0 - (hub_now_s - float(timer["on_station_s"]))
+    mark = (
+        " LAND"
+        if left_s < 600
+        else (" RELV" if hub_now_s >= timer.get("relief_at_s", 1e18) else "")
+    )
+    left_s = max(0.0, left_s)
+    return f"{int(left_s // 60):02d}:{int(left_s % 60):02d}{mark}"
+
+
 def _num(v, fmt: str, none: str = "-") -> str:
     return format(v, fmt) if isinstance(v, int | float) and math.isfinite(v) else none
 
@@ -229,6 +246,7 @@ class TopsideConsole(App):
         Binding("s", "shelve", "shelve 15 min", show=False),
         Binding("e", "export", "export session"),
         Binding("g", "check", "GO/NO-GO"),
+        Binding("d", "drone", "drone on/off station", show=False),
         Binding("v", "view", "camera view"),
         Binding("n", "next_camera", "next camera"),
     ]
@@ -356,11 +374,12 @@ class TopsideConsole(App):
     def _health(self, state: LiveState, now: float) -> None:
         table = self.query_one("#health", DataTable)
         cols = (
-            ("camera", "state", "fps", "lat ms", "age s", "markers", "px", "reproj", "±mm")
+            ("camera", "state", "fps", "lat ms", "age s", "markers", "px", "reproj", "±mm",
+             "flight")
             if self.compact
             else (
                 "camera", "source", "state", "fps", "lat ms", "age s", "markers", "px min",
-                "reproj", "±mm", "drops", "last error",
+                "reproj", "±mm", "flight", "drops", "last error",
             )
         )  # fmt: skip
         if cols != self._health_cols:
@@ -369,6 +388,9 @@ class TopsideConsole(App):
                 table.add_column(c, key=c)
             self._health_cols = cols
         offset = state.clock_offset_s()
+        session = state.session.body if state.session else {}
+        drones = session.get("drones") or {}
+        is_drone = session.get("drone_flight_min") or {}
         for name in sorted(state.health):
             e = state.health[name]
             h = e.body
@@ -403,6 +425,7 @@ class TopsideConsole(App):
                 "reproj": _num(h.get("reproj_px"), ".2f"),
                 "±mm": _num(h.get("sigma_mm"), ".0f"),
                 "drops": str(h.get("dropped", "-")),
+                "flight": _flight(drones.get(name), name in is_drone, now - offset),
                 "last error": str(h.get("last_error") or "")[:60],
             }
             cells = [
@@ -488,6 +511,16 @@ class TopsideConsole(App):
             self.query_one("#camera-image").image = image
 
     # ------------------------------------------------------------ actions
+
+    def action_drone(self) -> None:
+        """The selected camera's drone on station (its endurance timer starts) or off it."""
+        if self.camera is None:
+            self.message = "select a camera first (cursor keys in the table)"
+            return
+        session = self.client.state.snapshot().session
+        drones = (session.body.get("drones") or {}) if session else {}
+        op = "off_station" if self.camera in drones else "on_station"
+        self._control({"op": op, "camera": self.camera})
 
     def action_check(self) -> None:
         self.push_screen(CheckScreen())

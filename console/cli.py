@@ -387,6 +387,25 @@ def cmd_check(args: argparse.Namespace) -> int:
     return 0 if result.go else 1
 
 
+def cmd_drone(args: argparse.Namespace) -> int:
+    import getpass
+    import socket
+
+    from console.hub import control_for
+    from console.view import request
+
+    endpoint = args.control or control_for(args.hub)
+    if endpoint is None:
+        raise UserError(f"--hub {args.hub}: not tcp://HOST:PORT; name the socket with --control")
+    op = args.action.replace("-", "_")
+    operator = f"{getpass.getuser()}@{socket.gethostname()}"
+    reply = request(endpoint, {"op": op, "camera": args.camera, "operator": operator})
+    if not reply.get("ok"):
+        raise UserError(str(reply.get("text", "refused")))
+    _emit(args, reply, str(reply.get("text")))
+    return 0
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     from console.plan import PlanError, format_plan, relief_plan
 
@@ -716,6 +735,24 @@ def build_parser() -> argparse.ArgumentParser:
     chk.add_argument(
         "--seconds", type=_positive, default=3.0, help="how long to listen (default 3)"
     )
+
+    drone = add(
+        "drone",
+        cmd_drone,
+        "put a drone camera on station (its endurance timer starts) or take it off",
+        "Tells the hub that the drone carrying CAMERA is on station: its endurance timer counts "
+        "down the camera's flight_min (site file), the hub says 'relieve drone' at the flight "
+        "plan's relief time and 'LAND NOW' with less than 10 minutes left. off-station stops it.",
+    )
+    drone.add_argument("action", choices=("on-station", "off-station"))
+    drone.add_argument("camera", help="the drone's camera id (site file)")
+    drone.add_argument(
+        "--hub",
+        default="tcp://127.0.0.1:5600",
+        metavar="ENDPOINT",
+        help="the hub's publish endpoint; its control socket is the next port",
+    )
+    drone.add_argument("--control", metavar="ENDPOINT", help="the hub's control socket itself")
 
     plan = add(
         "plan",

@@ -27,6 +27,7 @@ DEFAULT_SCENARIO = "c2-p8"
 DEFAULT_MODEL = "half"
 DEFAULT_FPS = 15.0
 GRACE_S = 5.0
+DRONE_FLIGHT_MIN = 35.0  # DJI M210 RTK (thesis 4.5)
 
 
 def free_port() -> int:
@@ -50,12 +51,14 @@ def write_live_site(scenario: str, model_name: str, fps: float, folder: Path) ->
         cal.save(folder / "calib" / f"{cam.id}.json")
     path = folder / "site.toml"
     site = bundle_site(layout, f"demo {scenario}", path)
+    mounts = {cam.id: cam.mount for cam in layout.cameras}
     epoch = time.time()
     cameras = tuple(
         replace(
             c,
             source=f"sim://{scenario}?model={model_name}&fps={fps:g}&epoch={epoch:.3f}",
             endpoint=f"tcp://127.0.0.1:{free_port()}",
+            flight_min=DRONE_FLIGHT_MIN if mounts[c.id] == "drone" else None,
         )
         for c in site.cameras
     )

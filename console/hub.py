@@ -23,6 +23,7 @@ import os
 import signal
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,6 +33,7 @@ import zmq
 from console import rules
 from console.alarms import Alarm, AlarmBook, Transition
 from console.cones import ConeState, ConeTracker, epochs
+from console.drones import DroneTimer, HandoverWatch, drone_conditions
 from db.record import Recorder, open_session, site_id_for
 from db.site import Site, camera_endpoint
 from db.store import db_path, latest_calibration, open_store
@@ -147,6 +149,11 @@ class Hub:
         self.alarms = AlarmBook(record=self._alarm_transition)
         self.latest: dict[str, tuple[ConeState, float]] = {}  # cone -> (state, hub clock)
         self.store_error: str | None = None
+        self.drones: dict[str, DroneTimer] = {}  # drone cameras on station
+        self.flight_min = {c.id: c.flight_min for c in site.cameras if c.flight_min}
+        watchers = [p for c in site.cameras for p in c.pairs]
+        self.handovers = HandoverWatch(shared={p for p in watchers if watchers.count(p) > 1})
+        self.recent_handovers: deque = deque(maxlen=20)
         self.opened_s = time.time()
         self._last_alarms_s = 0.0
         self._last_alarm_publish_s = 0.0
@@ -259,6 +266,9 @@ class Hub:
                 view.sigma_mm = math.sqrt(max(sigmas)) * 1000.0
             for m in protocol.measurements(msg):
                 self.recorder.pair(m, seq, received_s)
+                handover = self.handovers.seen(m.pair, m.camera, m.t_s)
+                if handover is not None:
+                    self._handover(handover, received_s)
                 if m.t_s <= self.horizon_s:
                     self.stats.late += 1  # recorded raw; too late for its epoch
                     view.late += 1
@@ -418,7 +428,18 @@ class Hub:
             age = None if seen is None else now - seen
             out += rules.cone_conditions(cone, state, age, tolerance.get(cone, 0.15), uptime)
         out += rules.system_conditions(self.store_error, self.recorder.dropped)
+        out += drone_conditions(self.drones, now)
         return out
+
+    def _handover(self, h, now: float) -> None:
+        item = {"pair": h.pair, "from": h.from_camera, "to": h.to_camera, "t_s": h.first_s,
+                "gap_s": h.gap_s}  # fmt: skip
+        self.recent_handovers.append(item)
+        text = (
+            f"pair {h.pair} handed over from {h.from_camera} to {h.to_camera}: gap {h.gap_s:.2f} s"
+        )
+        self.recorder.event(now, "handover", h.to_camera, text, item)
+        log.info(text)
 
     def _alarm_transition(self, t: Transition, alarm: Alarm) -> None:
         self.recorder.alarm(t)
@@ -454,7 +475,24 @@ class Hub:
             if not isinstance(seconds, int | float) or not math.isfinite(seconds):
                 return {"ok": False, "text": "shelve needs seconds"}
             return {"ok": True, "text": self.alarms.shelve(alarm, float(seconds), operator, now)}
-        return {"ok": False, "text": f"unknown op {str(op)[:40]!r} (ack, shelve)"}
+        if op in ("on_station", "off_station"):
+            camera = str(req.get("camera", ""))[:64]
+            if camera not in self.flight_min:
+                drones = ", ".join(sorted(self.flight_min)) or "none"
+                return {"ok": False, "text": f"{camera!r} is not a drone camera (drones: {drones})"}
+            if op == "on_station":
+                self.drones[camera] = DroneTimer(camera, self.flight_min[camera], now)
+                text = f"drone {camera} on station: {self.flight_min[camera]:g} min of flight"
+            else:
+                if self.drones.pop(camera, None) is None:
+                    return {"ok": False, "text": f"drone {camera} was not on station"}
+                text = f"drone {camera} off station"
+            self.recorder.event(now, "drone", camera, f"{text} ({operator})")
+            return {"ok": True, "text": text}
+        return {
+            "ok": False,
+            "text": f"unknown op {str(op)[:40]!r} (ack, shelve, on_station, off_station)",
+        }
 
     def session_body(self, now: float) -> dict:
         try:
@@ -473,6 +511,9 @@ class Hub:
             "started_s": self.started_s,
             **self.site_info,
             "control": self.control_endpoint,
+            "drone_flight_min": self.flight_min,
+            "drones": {c: t.body(now) for c, t in self.drones.items()},
+            "handovers": list(self.recent_handovers),
             "rows_written": self.recorder.written,
             "rows_pending": self.recorder.pending_rows,
             "rows_dropped": self.recorder.dropped,

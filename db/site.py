@@ -102,6 +102,7 @@ class Camera:
     pose: CameraPose | None = None
     # Where its worker publishes (ZeroMQ); None: tcp://127.0.0.1 at DEFAULT_PORT + its index.
     endpoint: str | None = None
+    flight_min: float | None = None  # a drone's camera: its flight time on one battery
 
     def calibration_path(self, site: Site) -> Path | None:
         if self.calibration is None:
@@ -231,6 +232,7 @@ _CAMERA_FIELDS = {
     "axes": list,
     "pose": dict,
     "endpoint": str,
+    "flight_min": float,
 }
 _POSE_FIELDS = {
     "x_m": float,
@@ -253,6 +255,7 @@ _OPTIONAL = {
     "board_cols",
     "board_gap_m",
     "endpoint",
+    "flight_min",
     "lever_x_m",
     "lever_y_m",
 }
@@ -519,6 +522,12 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
                 "camera", i, "endpoint", f"{label}.endpoint",
                 f"'{endpoint}' is not a ZeroMQ endpoint like tcp://192.168.1.20:5601",
             )  # fmt: skip
+        flight = e.get("flight_min")
+        if flight is not None and not 0 < flight <= 600:
+            r.problem(
+                "camera", i, "flight_min", f"{label}.flight_min",
+                f"a drone's flight time of {flight:g} min: give 1 to 600",
+            )  # fmt: skip
         pose = None
         if "pose" in e:
             p = r.fields("pose", 0, e["pose"], _POSE_FIELDS, inline=("camera", i, "pose"))
@@ -538,6 +547,7 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
                     singles=tuple(e.get("singles", [])),
                     pose=pose,
                     endpoint=e.get("endpoint"),
+                    flight_min=flight,
                 )
             )
     if not cones:

@@ -444,7 +444,10 @@ def test_alarms_raised_acknowledged_over_the_control_socket_and_garbage_refused(
 
     reply = ask({"op": "ack", "alarm": "camera-lost.cam1", "operator": "anna@bridge"})
     assert reply == {"v": 1, "ok": True, "text": "acknowledged 1 alarm"}
-    assert ask({"op": "explode"})["text"] == "unknown op 'explode' (ack, shelve)"
+    assert (
+        ask({"op": "explode"})["text"]
+        == "unknown op 'explode' (ack, shelve, on_station, off_station)"
+    )
     assert ask({"op": "shelve", "alarm": "camera-lost.cam1"}) == {
         "v": 1, "ok": False, "text": "shelve needs seconds",
     }  # fmt: skip
