@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import shutil
 import signal
 import threading
 import time
@@ -44,6 +45,7 @@ log = logging.getLogger("topside.hub")
 
 DEFAULT_PUBLISH = "tcp://127.0.0.1:5600"
 ALARMS_EVERY_S = 0.25
+DISK_EVERY_S = 5.0
 IDS_RECENT_S = 1.5  # an unknown or duplicate id seen this recently is still in view
 MAX_REQUEST_BYTES = 4096
 LATENCY_S = 0.05  # wait at most this long past a capture time for the cameras of its epoch
@@ -69,6 +71,8 @@ class CameraView:
     last_late_event_s: float = 0.0
     unknown_ids: dict[int, float] = field(default_factory=dict)  # id -> when last in view
     duplicate_ids: dict[int, float] = field(default_factory=dict)
+    restarted_s: float | None = None  # when its worker was seen to start again
+    skews: deque = field(default_factory=lambda: deque(maxlen=20))  # received - sent, s
     latency_ms: float | None = None  # capture to the hub, of the newest measurement
     sigma_mm: float | None = None  # the worst axis of its newest pair's covariance
 
@@ -154,6 +158,13 @@ class Hub:
         watchers = [p for c in site.cameras for p in c.pairs]
         self.handovers = HandoverWatch(shared={p for p in watchers if watchers.count(p) > 1})
         self.recent_handovers: deque = deque(maxlen=20)
+        self._last_disk_s = -math.inf
+        self._sizes: deque = deque(maxlen=120)  # (hub clock, store bytes), once a second
+        self._disk: tuple[int | None, int | None] = (None, None)
+        cx = sum(c.x_m for c in site.cones) / len(site.cones)
+        cy = sum(c.y_m for c in site.cones) / len(site.cones)
+        self.reach_m = max(math.hypot(c.x_m - cx, c.y_m - cy) for c in site.cones)
+        self.min_tolerance_m = min(c.tolerance_m for c in site.cones)
         self.opened_s = time.time()
         self._last_alarms_s = 0.0
         self._last_alarm_publish_s = 0.0
@@ -249,6 +260,8 @@ class Hub:
                 view.lost_messages += seq - last - 1
             elif last is not None and seq < last:
                 self.recorder.event(received_s, "worker", msg.name, "worker restarted")
+                view.restarted_s = received_s
+                view.skews.clear()
             view.last_seq[msg.kind] = seq
         if view.lost:
             view.lost = False
@@ -295,6 +308,7 @@ class Hub:
                     self.buffer.append((m, seq, received_s))
         elif msg.kind == "health":
             view.last_heartbeat_s = received_s
+            view.skews.append(received_s - float(body["t_s"]))
             view.health = body
             self.recorder.health(body, received_s)
             self._publish("health", msg.name, {**body, **self._seen_by_hub(view), "lost": False})
@@ -422,6 +436,9 @@ class Hub:
             recent = {i for i, t in view.unknown_ids.items() if now - t <= IDS_RECENT_S}
             twice = {i for i, t in view.duplicate_ids.items() if now - t <= IDS_RECENT_S}
             out += rules.id_conditions(name, recent, twice)
+        for name, view in self.cameras.items():
+            skew = min(view.skews) if len(view.skews) >= 5 else None  # the least delayed
+            out += rules.host_conditions(name, skew, view.restarted_s, now)
         tolerance = {c.name: c.tolerance_m for c in self.site.cones}
         for cone in sorted(self.monitored):
             state, seen = self.latest.get(cone, (None, None))
@@ -429,6 +446,20 @@ class Hub:
             out += rules.cone_conditions(cone, state, age, tolerance.get(cone, 0.15), uptime)
         out += rules.system_conditions(self.store_error, self.recorder.dropped)
         out += drone_conditions(self.drones, now)
+        if now - self._last_disk_s > DISK_EVERY_S:
+            self._last_disk_s = now
+            try:
+                usage = shutil.disk_usage(self.store_path.parent)
+                self._disk = (usage.free, usage.total)
+            except OSError:
+                self._disk = (None, None)
+        out += rules.disk_conditions(*self._disk, self.store_rate_bps())
+        fresh = [s for s, seen in self.latest.values() if now - seen <= rules.CONE_LOST_S]
+        if fresh:
+            newest = max(fresh, key=lambda s: s.t_s)
+            heading = newest.heading_deg if math.isfinite(newest.heading_deg) else None
+            lowest = min(s.clearance_m for s in fresh)
+            out += rules.heading_conditions(heading, self.reach_m, self.min_tolerance_m, lowest)
         return out
 
     def _handover(self, h, now: float) -> None:
@@ -503,6 +534,8 @@ class Hub:
             )
         except OSError:
             size = -1
+        if size >= 0:
+            self._sizes.append((now, size))
         return {
             "session": self.session_id,
             "resumed": self.resumed,
@@ -518,6 +551,8 @@ class Hub:
             "rows_pending": self.recorder.pending_rows,
             "rows_dropped": self.recorder.dropped,
             "store_bytes": size,
+            "store_bytes_per_h": self.store_rate_bps() * 3600.0,
+            "disk_free_bytes": self._disk[0],
             "store": str(self.store_path),
             "received": self.stats.received,
             "decode_errors": self.stats.decode_errors,
@@ -526,6 +561,13 @@ class Hub:
             "last_error": self.stats.last_error,
             "lost_messages": {k: v.lost_messages for k, v in self.cameras.items()},
         }
+
+    def store_rate_bps(self) -> float:
+        """How fast the store grows, over the last two minutes."""
+        if len(self._sizes) < 2:
+            return 0.0
+        (t0, s0), (t1, s1) = self._sizes[0], self._sizes[-1]
+        return max(0.0, (s1 - s0) / (t1 - t0)) if t1 > t0 else 0.0
 
     def status_line(self) -> str:
         return (

@@ -15,6 +15,10 @@ MIN_RATE_HZ = 10.0  # thesis Table 2.1: at least 10 Hz
 LOWER_WATCH_M = 1.0  # clearance under which a cone outside its tolerance means DO NOT LOWER
 REPROJ_WARN_PX = 2.0  # a marker this far from its model: damaged, bent or dirty
 CONE_LOST_S = 1.0  # a monitored cone with no position for this long
+SKEW_WARN_S = 0.2  # a camera host's clock this far from the hub's spoils the fusion by time
+RESTART_SHOWN_S = 60.0  # a worker restart stays an alarm this long (then it is in the events)
+DISK_MIN_BYTES = 1 << 30  # under 1 GiB free, or under 5 % of the disk
+DISK_MIN_FRACTION = 0.05
 
 
 def camera_conditions(
@@ -202,3 +206,65 @@ def system_conditions(store_error: str | None, rows_dropped: int) -> list[Condit
             )
         )  # fmt: skip
     return out
+
+
+def host_conditions(
+    camera: str, skew_s: float | None, restarted_s: float | None, now_s: float
+) -> list[Condition]:
+    """The camera's host: its clock against the hub's, and a worker that started again."""
+    out = []
+    if skew_s is not None and abs(skew_s) > SKEW_WARN_S:
+        out.append(
+            Condition(
+                f"clock-skew.{camera}", MEDIUM,
+                f"camera {camera}: its host's clock is {skew_s:+.2f} s from the hub's",
+                "synchronise the clocks (chrony/PTP): the hub fuses cameras by capture time",
+                camera, on_delay_s=5.0, off_delay_s=10.0,
+            )
+        )  # fmt: skip
+    if restarted_s is not None and now_s - restarted_s < RESTART_SHOWN_S:
+        out.append(
+            Condition(
+                f"worker-restarted.{camera}", LOW,
+                f"camera {camera}: its worker restarted",
+                f"read its log (journalctl -u topside-worker@{camera}) for why", camera,
+                off_delay_s=0.0,
+            )
+        )  # fmt: skip
+    return out
+
+
+def disk_conditions(free_bytes: int | None, total_bytes: int | None, rate_bps: float) -> list:
+    if free_bytes is None or not total_bytes:
+        return []
+    if free_bytes >= DISK_MIN_BYTES and free_bytes >= DISK_MIN_FRACTION * total_bytes:
+        return []
+    hours = free_bytes / rate_bps / 3600.0 if rate_bps > 0 else math.inf
+    left = f", about {hours:.1f} h of recording" if math.isfinite(hours) else ""
+    return [
+        Condition(
+            "disk-low", HIGH, f"disk nearly full: {free_bytes / 1e6:.0f} MB left{left}",
+            "free space on the store's disk now; the hub keeps rows in memory when it is full",
+            "hub", off_delay_s=10.0,
+        )
+    ]  # fmt: skip
+
+
+def heading_conditions(
+    heading_deg: float | None, reach_m: float, tolerance_m: float, lowest_clearance_m: float
+) -> list[Condition]:
+    """The topside's heading near set-down: turned so far that its farthest cone (reach_m
+    from the middle) would miss its bucket by more than the tolerance."""
+    if heading_deg is None or not math.isfinite(heading_deg) or lowest_clearance_m >= LOWER_WATCH_M:
+        return []
+    allowed_deg = math.degrees(tolerance_m / max(reach_m, 1e-6))
+    if abs(heading_deg) <= allowed_deg:
+        return []
+    return [
+        Condition(
+            "heading", HIGH,
+            f"heading {heading_deg:+.2f}° beyond ±{allowed_deg:.2f}°: the corner cones miss",
+            "turn the topside (crane slew / DP heading) before lowering further", "topside",
+            on_delay_s=0.5, off_delay_s=1.0,
+        )
+    ]  # fmt: skip

@@ -121,3 +121,21 @@ def test_camera_rules_from_a_heartbeat():
     assert [c.id for c in id_conditions("c1", {40}, {3})] == [
         "marker-unknown.c1.40", "marker-twice.c1.3",
     ]  # fmt: skip
+
+
+def test_host_clock_skew_worker_restart_disk_and_heading():
+    from console.rules import disk_conditions, heading_conditions, host_conditions
+
+    (c,) = host_conditions("c1", 0.8, None, 100.0)
+    assert c.id == "clock-skew.c1" and "+0.80 s" in c.text
+    assert host_conditions("c1", 0.05, None, 100.0) == []
+    assert [c.id for c in host_conditions("c1", None, 90.0, 100.0)] == ["worker-restarted.c1"]
+    assert host_conditions("c1", None, 10.0, 100.0) == []  # a minute later it is history
+    (d,) = disk_conditions(500_000_000, 100_000_000_000, 1_000_000 / 3600)
+    assert d.id == "disk-low" and "500 MB left, about 500.0 h" in d.text
+    assert disk_conditions(50_000_000_000, 100_000_000_000, 1.0) == []
+    # 20 m reach, 0.15 m tolerance: 0.43 degrees allowed, only near set-down
+    (h,) = heading_conditions(0.6, 20.0, 0.15, 0.5)
+    assert "beyond ±0.43°" in h.text
+    assert heading_conditions(0.3, 20.0, 0.15, 0.5) == []
+    assert heading_conditions(5.0, 20.0, 0.15, 2.5) == []  # high above: turning is fine
