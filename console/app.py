@@ -602,7 +602,7 @@ class TopsideConsole(App):
             from console.export import export_session
 
             manifest = export_session(store, session, out, fmt="csv", progress=progress)
-            rows = sum(int(f.get("rows", 0)) for f in manifest.get("files", []))
+            rows = sum(int(t.get("rows", 0)) for t in manifest.get("tables", {}).values())
             self.message = f"exported {rows} rows to {out}"
         except Exception as exc:  # the console must say it and carry on
             self.message = f"export failed: {str(exc).splitlines()[0][:120]}"
