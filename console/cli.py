@@ -73,6 +73,30 @@ def _progress(enabled: bool):
         yield update
 
 
+@contextmanager
+def _fraction_progress(enabled: bool, what: str):
+    """A progress bar for work that reports progress(fraction, text); a no-op elsewhere."""
+    if not enabled or not sys.stderr.isatty():
+        yield lambda fraction, text: None
+        return
+    from rich.progress import BarColumn, Progress, TaskProgressColumn, TimeRemainingColumn
+
+    with Progress(
+        "[progress.description]{task.description}",
+        BarColumn(),
+        TaskProgressColumn(),
+        TimeRemainingColumn(),
+        "{task.fields[text]}",
+        transient=True,
+    ) as bar:
+        task = bar.add_task(what, total=1.0, text="")
+
+        def update(fraction: float, text: str) -> None:
+            bar.update(task, completed=fraction, text=text)
+
+        yield update
+
+
 # ---- site -------------------------------------------------------------------------------------
 
 
@@ -304,6 +328,78 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except RuntimeError as exc:
         raise UserError(str(exc)) from None
     _emit(args, summary, format_summary(summary))
+    return 0
+
+
+# ---- sessions: list, export, verify, report, decay ---------------------------------------------
+
+
+def cmd_sessions(args: argparse.Namespace) -> int:
+    from console.export import SessionError, format_sessions, list_sessions
+
+    try:
+        sessions = list_sessions(args.db)
+    except SessionError as exc:
+        raise UserError(str(exc)) from None
+    _emit(args, sessions, format_sessions(sessions, time.time()))
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from console.export import SessionError, export_session, format_export
+
+    try:
+        with _fraction_progress(not args.json, "export") as bar:
+            manifest = export_session(args.db, args.session, args.out, args.format, bar)
+    except SessionError as exc:
+        raise UserError(str(exc)) from None
+    _emit(args, manifest, format_export(manifest, args.out))
+    return 0
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    from console.export import SessionError, format_verify, verify_export
+
+    try:
+        result = verify_export(args.folder)
+    except SessionError as exc:
+        raise UserError(str(exc)) from None
+    _emit(args, result, format_verify(result))
+    return 0 if result["ok"] else 1
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from console.export import SessionError
+    from console.report import build_report, format_report
+
+    try:
+        with _fraction_progress(not args.json, "report") as bar:
+            result = build_report(args.db, args.session, args.out, args.truth, bar)
+    except SessionError as exc:
+        raise UserError(str(exc)) from None
+    _emit(args, result, format_report(result))
+    return 0
+
+
+def cmd_decay(args: argparse.Namespace) -> int:
+    from console.decay import DecayError, decay_report, format_decay
+    from console.export import SessionError
+
+    try:
+        result = decay_report(
+            args.db,
+            args.session,
+            cone=args.cone,
+            axis=args.axis,
+            start_s=args.start_s,
+            end_s=args.end_s,
+            pairs=args.pairs,
+            camera=args.camera,
+            plot=args.plot,
+        )
+    except (SessionError, DecayError) as exc:
+        raise UserError(str(exc)) from None
+    _emit(args, result, format_decay(result))
     return 0
 
 
@@ -616,6 +712,96 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument(
         "--out", type=Path, help="keep the site, store and logs here (default: a temporary folder)"
+    )
+
+    ses = add(
+        "sessions",
+        cmd_sessions,
+        "list the recorded sessions of the store",
+        "Every session the hub recorded into the store: its number, when it started, how long "
+        "it ran, whether it is still open (a hub resumes an open session), its cone and pair "
+        "rows and its site. Read-only: safe while the hub records.",
+        uses_store=True,
+    )
+    del ses
+
+    exp = add(
+        "export",
+        cmd_export,
+        "export a session to files with a manifest of SHA-256 hashes",
+        "Write one session into a new folder: its cone offsets, raw pair measurements, health "
+        "samples, alarms, events (and snapshots, when the store has them), one file per table, "
+        "the site file, and manifest.json (site, calibrations, software, time span, row counts, "
+        "the SHA-256 of every file; SHA256SUMS has the same for `sha256sum -c`). Read in one "
+        "read-only transaction: safe while the hub records, which it never blocks (docs/"
+        "sessions.md).",
+        uses_store=True,
+    )
+    exp.add_argument("session", help="session number (see `topside sessions`), or 'last'")
+    exp.add_argument("--out", required=True, type=Path, help="folder to write (new or empty)")
+    exp.add_argument(
+        "--format", choices=("csv", "jsonl"), default="csv", help="table files (default csv)"
+    )
+
+    ver = add(
+        "verify",
+        cmd_verify,
+        "check an exported session against its manifest",
+        "Recompute the SHA-256 of every file of an export and compare them, the sizes and the "
+        "row counts with its manifest; name every file missing, changed or not listed. Exit "
+        "code 0 when all match, 1 when not.",
+    )
+    ver.add_argument("folder", type=Path, help="the folder `topside export` wrote")
+
+    rp = add(
+        "report",
+        cmd_report,
+        "an HTML report of a session, plots embedded",
+        "Write one self-contained HTML file: offsets per cone, clearance, heading, measurement "
+        "rate and camera health over time, alarms and events on the time axis. With ground "
+        "truth (--truth, or recomputed for cameras that were sim://...&epoch=E) also the error "
+        "analysis of thesis appendix E: error over time against the 150 mm band, the error "
+        "distributions and the MAE / MAX / sigma / mu table. Read-only: safe while the hub "
+        "records.",
+        uses_store=True,
+    )
+    rp.add_argument("session", help="session number (see `topside sessions`), or 'last'")
+    rp.add_argument("--out", required=True, type=Path, help="the HTML file to write")
+    rp.add_argument(
+        "--truth",
+        type=Path,
+        help="truth.csv of the bundle the session was recorded from (rows matched by frame)",
+    )
+
+    dc = add(
+        "decay",
+        cmd_decay,
+        "natural period and logarithmic decrement of a free decay (thesis F.1)",
+        "From one cone's motion along one axis in a session: the natural period, the damped "
+        "period, the logarithmic decrement and the damping ratio of a free decay (a body let "
+        "go from an offset), and a plot of the motion with the extremes used and the fitted "
+        "decay. The stretch before the release and the tail lost in the noise are left out; "
+        "--start-s/--end-s choose the stretch by hand.",
+        uses_store=True,
+    )
+    dc.add_argument("session", help="session number (see `topside sessions`), or 'last'")
+    dc.add_argument("--cone", required=True, metavar="X", help="the cone (as in the site file)")
+    dc.add_argument("--axis", required=True, choices=("x", "y", "z"), help="vessel axis")
+    dc.add_argument(
+        "--start-s", type=float, help="from this many seconds after the cone's first row"
+    )
+    dc.add_argument("--end-s", type=float, help="up to this many seconds after its first row")
+    dc.add_argument(
+        "--pairs",
+        action="store_true",
+        help="use the raw pair measurements of the cone (one camera: --camera) instead of the "
+        "tracked cone",
+    )
+    dc.add_argument("--camera", metavar="ID", help="with --pairs: the camera whose pair to use")
+    dc.add_argument(
+        "--plot",
+        type=Path,
+        help="the plot's PNG file (default decay-SESSION-CONE-AXIS.png here)",
     )
 
     from worker.run import add_arguments as worker_arguments

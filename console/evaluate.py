@@ -357,11 +357,41 @@ def evaluate_cones(
         qualities[r["cone"]][r["quality"]] += 1
         if r["heading_deg"] != "":
             heading[f] = _float(r, "heading_deg", cones_path, i)
-    for cone in [c for c in derived if c not in truth]:
-        del derived[cone]  # an older bundle has truth for the monitored cones only
+    ev = score_cones(
+        measured,
+        derived,
+        heading,
+        {c: dict(q) for c, q in qualities.items()},
+        (truth, heading_truth, monitored),
+        where=str(cones_path),
+        truth_where=str(truth_path),
+    )
+    if visibility_path is not None and visibility_path.is_file():
+        ev.visible = visible_availability(_pairs_beside(cones_path), visibility_path)
+    return ev
+
+
+Series = dict[str, dict[int, np.ndarray]]  # cone -> frame -> (dx, dy, dz)
+
+
+def score_cones(
+    measured: Series,
+    derived: Series,
+    heading: dict[int, float],
+    qualities: dict[str, dict[str, int]],
+    truth: tuple[Series, dict[int, float], set[str]],
+    *,
+    where: str,
+    truth_where: str,
+) -> ConeEvaluation:
+    """Scores tracked cones against the truth (as read_truth returns it), frame numbers the keys
+    of both: the monitored cones, the derived cones apart, the heading (evaluate_cones on files,
+    the session report on the store). `where` and `truth_where` name the two in errors."""
+    truth, heading_truth, monitored = truth
+    derived = {c: v for c, v in derived.items() if c in truth}  # older bundles: monitored only
     for cone in measured:
         if cone not in truth:
-            raise EvalError(f"{cones_path}: cone {cone} has no truth in {truth_path}")
+            raise EvalError(f"{where}: cone {cone} has no truth in {truth_where}")
 
     def stats(group: str, values: dict[int, np.ndarray], cone: str) -> list[AxisStats]:
         return [
@@ -393,16 +423,11 @@ def evaluate_cones(
     heading_stats = None
     if heading_truth and heading:
         heading_stats = axis_stats("heading (deg)", "yaw", heading, heading_truth, angle_deg=True)
-    visible = (
-        visible_availability(_pairs_beside(cones_path), visibility_path)
-        if visibility_path is not None and visibility_path.is_file()
-        else []
-    )
     return ConeEvaluation(
         per_cone=per_cone,
         derived=derived_stats,
         heading=heading_stats,
-        visible=visible,
+        visible=[],
         qualities={c: dict(q) for c, q in sorted(qualities.items())},
         overall_mae_m=float(np.mean(all_abs)) if all_abs else math.nan,
         overall_max_m=float(np.max(all_abs)) if all_abs else math.nan,

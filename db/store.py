@@ -6,6 +6,7 @@ a reader (a console, an export) never blocks the writer.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import os
@@ -225,13 +226,48 @@ def db_path(explicit: str | os.PathLike | None = None) -> Path:
     return Path(explicit or os.environ.get(DB_ENV) or DEFAULT_DB)
 
 
+def private_dir(path: Path) -> None:
+    """Makes the folder and any missing parents, each 0700; an existing folder is left alone."""
+    missing = []
+    while not path.exists():
+        missing.append(path)
+        path = path.parent
+    for folder in reversed(missing):
+        folder.mkdir(mode=0o700, exist_ok=True)
+        os.chmod(folder, 0o700)  # whatever the umask
+
+
+def private_file(path: Path) -> int:
+    """Creates a new file 0600 (never an existing one) and returns its descriptor."""
+    return os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+
+
+def write_private(path: Path, data: str | bytes) -> None:
+    """Writes a whole file 0600: beside it first, then renamed over it, so a reader never sees
+    half of one."""
+    path = Path(path)
+    private_dir(path.parent)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        with open(private_file(tmp), "wb") as fh:
+            fh.write(data.encode("utf-8") if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def open_store(path: str | os.PathLike | None = None) -> sqlite_utils.Database:
+    """Opens (or makes) the store and brings its schema up to date. A new store is 0600 from its
+    first byte, in a 0700 folder if the folder is new; SQLite gives its -wal and -shm files the
+    store's permissions."""
     p = db_path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fresh = not p.exists()
+    private_dir(p.parent)
+    if not p.exists():
+        with contextlib.suppress(FileExistsError):  # another process made it first
+            os.close(private_file(p))
     db = sqlite_utils.Database(p)
-    if fresh:
-        os.chmod(p, 0o600)
     db.execute("PRAGMA journal_mode=WAL")
     db.execute("PRAGMA synchronous=NORMAL")
     db.execute("PRAGMA foreign_keys=ON")

@@ -1,4 +1,4 @@
-"""Shared fixtures: the real OpenCV sample data in /work/shared/data/real."""
+"""Shared fixtures: the real OpenCV sample data in /work/shared/data/real, a recorded session."""
 
 from pathlib import Path
 
@@ -16,3 +16,48 @@ def real_data() -> Path:
             "(tests/../../shared/data/real); restore it, these tests must not be skipped"
         )
     return REAL_DATA
+
+
+@pytest.fixture(scope="session")
+def sim_session(tmp_path_factory) -> Path:
+    """A real recorded session, shared by the export and report tests (recording costs the
+    most): four simulated cameras on one scene clock (sim://c2-p5?...&epoch=E), one worker
+    process each and the hub recording into a SQLite file, as the demo runs them, until the
+    store holds 4 s of tracked cones. The store."""
+    import sqlite3
+    import time
+
+    from console.demo import Processes, free_port, write_live_site
+    from db.site import parse_site
+
+    folder = tmp_path_factory.mktemp("sim-session")
+    site = write_live_site("c2-p5", "thesis", 10.0, folder)
+    store = folder / "topside.sqlite"
+    procs = Processes()
+    args = ["--site", str(site)]
+    publish = f"tcp://127.0.0.1:{free_port()}"
+    try:
+        procs.start("hub", ["hub", *args, "--db", str(store), "--publish", publish], folder)
+        for cam in parse_site(site).cameras:
+            procs.start(cam.id, ["worker", "--camera", cam.id, *args], folder)
+        deadline = time.monotonic() + 120.0
+        while True:
+            assert not procs.dead(), f"{procs.dead()} stopped: see the logs in {folder}"
+            assert time.monotonic() < deadline, f"too little recorded in 120 s: {folder}"
+            time.sleep(0.5)
+            if not store.exists():
+                continue
+            try:
+                db = sqlite3.connect(f"file:{store}?mode=ro", uri=True)
+                rows = db.execute("select count(*) from cone_offsets").fetchone()[0]
+                cams = db.execute("select count(distinct camera) from pair_measurements")
+                n_cams = cams.fetchone()[0]
+                db.close()
+            except sqlite3.Error:  # the hub is still making its tables
+                continue
+            if rows >= 4 * 40 and n_cams == 4:  # 4 cones, 40 epochs at 10 fps
+                break
+    finally:
+        codes = procs.stop()
+    assert set(codes.values()) == {0}, codes
+    return store

@@ -400,11 +400,22 @@ class SimSource:
             self.skipped += tick - self.tick - 1
         self.tick = tick
         t_s = epoch_wall_s + tick / self.fps if shared is not None else time.time()
-        scene_s = (tick / self.fps) % self.duration_s if self.duration_s > 0 else tick / self.fps
-        return t_s, self.renderer.render(scene_s)
+        return t_s, self.renderer.render(float(sim_scene_s(tick, self.fps, self.duration_s)))
 
     def close(self) -> None:
         self.renderer = None
+
+
+def sim_scene_s(tick: int | np.ndarray, fps: float, duration_s: float) -> np.ndarray:
+    """The scene time frame `tick` of a sim:// source shows: the procedure loops. With
+    ?epoch=E that frame was captured at E + tick / fps (sim_tick goes back)."""
+    t_s = np.asarray(tick, dtype=np.float64) / fps
+    return t_s % duration_s if duration_s > 0 else t_s
+
+
+def sim_tick(t_s: float | np.ndarray, epoch_s: float, fps: float) -> np.ndarray:
+    """The frame number of a capture time of sim://SCENARIO?...&epoch=E sources."""
+    return np.rint((np.asarray(t_s, dtype=np.float64) - epoch_s) * fps).astype(np.int64)
 
 
 def live_source(

@@ -354,16 +354,23 @@ def render_bundle(
     return out_dir
 
 
+def truth_at(
+    times_s: np.ndarray, motion: Trajectory | SceneMotion, layout: Layout
+) -> tuple[np.ndarray, np.ndarray]:
+    """The truth at scene times (n,): every cone's offset from set-down (n, cones, 3), in the
+    order of layout.cones, and the topside's heading in degrees (n,)."""
+    motion = _as_motion(motion)
+    points = np.array([(c.x_m, c.y_m, c.z_m) for c in layout.cones])
+    return motion.point_offsets_m(times_s, points), motion.yaw_deg(times_s)
+
+
 def write_truth(
     path: Path, times_s: np.ndarray, motion: Trajectory | SceneMotion, layout: Layout
 ) -> None:
     """One row per frame per cone of the topside (A-D): the offset of the cone's nominal point
     from set-down by the topside's rigid motion, its heading, and whether a pair watches it."""
-    motion = _as_motion(motion)
     monitored = set(layout.monitored_cones())
-    points = np.array([(c.x_m, c.y_m, c.z_m) for c in layout.cones])
-    offsets = motion.point_offsets_m(times_s, points)
-    heading = motion.yaw_deg(times_s)
+    offsets, heading = truth_at(times_s, motion, layout)
     with path.open("w", newline="") as f:
         out = csv.writer(f)
         out.writerow(TRUTH_HEADER)

@@ -1,0 +1,625 @@
+"""Recorded sessions: listing them, exporting one to files that can be verified years later, and
+reading one consistently while the hub goes on recording.
+
+Every read goes through its own read-only connection in one read transaction: with the store in
+WAL the hub's writes go on beside it and are never blocked, and what is read is the session as
+it stood at one instant (a batch the hub commits during an export is wholly in it or wholly
+not). An export is written into a hidden folder beside DIR and renamed to DIR when it is
+complete, so a DIR that exists holds a whole export; its files are 0600, its folders 0700.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import hashlib
+import json
+import math
+import os
+import shutil
+import sqlite3
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from db.store import db_path, private_dir, private_file
+from worker import software_version
+
+FORMATS = ("csv", "jsonl")
+FORMAT = "topside-session-export/1"
+MANIFEST = "manifest.json"
+SUMS = "SHA256SUMS"  # the same hashes for `sha256sum -c`, the manifest's own among them
+# The session tables, in the order they are exported; a table the store does not have (one
+# from a later migration, in an older store) is skipped and said so in the manifest.
+SESSION_TABLES = (
+    "cone_offsets",
+    "pair_measurements",
+    "health_samples",
+    "alarms",
+    "events",
+    "snapshots",
+)
+PROGRESS_ROWS = 2000  # progress is reported this often
+Progress = Callable[[float, str], None]
+
+
+class SessionError(ValueError):
+    """A store or session that cannot be read as asked; one line, with what to do."""
+
+
+def _utc(t_s: float | None) -> str | None:
+    if t_s is None:
+        return None
+    return datetime.datetime.fromtimestamp(t_s, datetime.UTC).isoformat(timespec="seconds")
+
+
+# ---------------------------------------------------------------- reading
+
+
+def connect_readonly(store_path: str | os.PathLike | None) -> sqlite3.Connection:
+    """A read-only connection to the store; it never writes, so it never blocks the hub."""
+    path = db_path(store_path)
+    if not path.is_file():
+        raise SessionError(f"{path}: no such store: name it with --db PATH or $TOPSIDE_DB")
+    conn = sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True, isolation_level=None)
+    conn.execute("PRAGMA busy_timeout=5000")
+    return conn
+
+
+def _tables(conn: sqlite3.Connection) -> set[str]:
+    return {r[0] for r in conn.execute("select name from sqlite_master where type = 'table'")}
+
+
+def _columns(conn: sqlite3.Connection, table: str) -> list[str]:
+    return [r[1] for r in conn.execute(f"pragma table_info({table})")]
+
+
+class SessionReader:
+    """One session of a store, read in one read transaction (use it as a context manager).
+
+    `tables` are the session tables this store has (each with a session_id column); `skipped`
+    says why the others are not there.
+    """
+
+    def __init__(self, store_path: str | os.PathLike | None, session: int | str):
+        self.store_path = db_path(store_path)
+        self._session = session
+        self.conn: sqlite3.Connection | None = None
+
+    def __enter__(self) -> SessionReader:
+        self.conn = connect_readonly(self.store_path)
+        try:
+            self.conn.execute("begin")  # deferred: the first read takes the snapshot
+            present = _tables(self.conn)
+            if "sessions" not in present:
+                raise SessionError(f"{self.store_path}: no sessions recorded in this store")
+            self.session = self._session_row(present)
+            self.id = int(self.session["id"])
+            self.tables: list[str] = []
+            self.skipped: dict[str, str] = {}
+            for table in SESSION_TABLES:
+                if table not in present:
+                    self.skipped[table] = "not in this store"
+                elif "session_id" not in _columns(self.conn, table):
+                    self.skipped[table] = "has no session_id column"
+                else:
+                    self.tables.append(table)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.conn is not None:
+            self.conn.close()  # the read transaction ends with it; nothing was written
+            self.conn = None
+
+    def _session_row(self, present: set[str]) -> dict:
+        text = str(self._session).strip()
+        if text in ("last", "latest"):
+            rows = self.query("select * from sessions order by id desc limit 1")
+            if not rows:
+                raise SessionError(f"{self.store_path}: no sessions recorded in this store")
+            return rows[0]
+        try:
+            sid = int(text)
+        except ValueError:
+            raise SessionError(
+                f"session '{text}': give a session number or 'last' (see `topside sessions`)"
+            ) from None
+        rows = self.query("select * from sessions where id = ?", (sid,))
+        if not rows:
+            raise SessionError(
+                f"{self.store_path}: no session {sid}: see `topside sessions --db "
+                f"{self.store_path}`"
+            )
+        return rows[0]
+
+    def query(self, sql: str, params: tuple = ()) -> list[dict]:
+        assert self.conn is not None
+        cur = self.conn.execute(sql, params)
+        names = [d[0] for d in cur.description]
+        return [dict(zip(names, r, strict=True)) for r in cur]
+
+    def columns(self, table: str) -> list[str]:
+        assert self.conn is not None
+        return _columns(self.conn, table)
+
+    def has_column(self, table: str, column: str) -> bool:
+        return table in self.tables and column in self.columns(table)
+
+    def count(self, table: str) -> int:
+        assert self.conn is not None
+        sql = f"select count(*) from {table} where session_id = ?"
+        return int(self.conn.execute(sql, (self.id,)).fetchone()[0])
+
+    def _select(self, table: str, columns: list[str], where: str) -> str:
+        order = "t_s, rowid" if "t_s" in self.columns(table) else "rowid"
+        extra = f" and ({where})" if where else ""
+        return (
+            f"select {', '.join(columns)} from {table} where session_id = ?{extra} order by {order}"
+        )
+
+    def rows(
+        self, table: str, columns: list[str] | None = None, where: str = "", params: tuple = ()
+    ) -> Iterator[tuple]:
+        """The session's rows of a table, by capture time (then as recorded)."""
+        assert self.conn is not None
+        sql = self._select(table, columns or self.columns(table), where)
+        yield from self.conn.execute(sql, (self.id, *params))
+
+    def array(
+        self, table: str, columns: list[str], where: str = "", params: tuple = ()
+    ) -> np.ndarray:
+        """Numeric columns (or SQL expressions) of the session's rows as an (n, k) float array,
+        NULL as nan, read in chunks (a long session has millions of rows)."""
+        assert self.conn is not None
+        cur = self.conn.execute(self._select(table, columns, where), (self.id, *params))
+        chunks = []
+        while rows := cur.fetchmany(65536):
+            chunks.append(np.array(rows, dtype=np.float64).reshape(len(rows), len(columns)))
+        return np.concatenate(chunks) if chunks else np.zeros((0, len(columns)))
+
+    def site(self) -> dict | None:
+        rows = self.query("select * from sites where id = ?", (self.session["site_id"],))
+        return rows[0] if rows else None
+
+    def cameras(self) -> list[dict]:
+        return self.query(
+            "select * from cameras where site_id = ? order by rowid", (self.session["site_id"],)
+        )
+
+    def cones(self) -> list[dict]:
+        return self.query(
+            "select * from cones where site_id = ? order by rowid", (self.session["site_id"],)
+        )
+
+    def calibrations(self) -> dict[str, dict]:
+        """Per camera of the site: the newest calibration stored before the session ended."""
+        end = _utc(self.session["ended_s"]) if self.session["ended_s"] is not None else None
+        out: dict[str, dict] = {}
+        for cam in self.cameras():
+            sql = "select * from calibrations where camera = ?"
+            params: tuple = (cam["id"],)
+            if end is not None:
+                sql += " and stored_at <= ?"
+                params += (end,)
+            rows = self.query(sql + " order by id desc limit 1", params)
+            if rows:
+                r = rows[0]
+                out[cam["id"]] = {
+                    "id": r["id"],
+                    "image_size_px": [r["width_px"], r["height_px"]],
+                    "K": json.loads(r["K"]),
+                    "dist": json.loads(r["dist"]),
+                    "rms_px": r["rms_px"],
+                    "method": r["method"],
+                    "calibrated_at": r["calibrated_at"],
+                    "stored_at": r["stored_at"],
+                }
+        return out
+
+    def span(self) -> tuple[float | None, float | None]:
+        """The first and last capture time of any row of the session."""
+        lo, hi = None, None
+        for table in self.tables:
+            if "t_s" not in self.columns(table):
+                continue
+            sql = f"select min(t_s), max(t_s) from {table} where session_id = ?"
+            a, b = self.conn.execute(sql, (self.id,)).fetchone()
+            if a is not None:
+                lo = a if lo is None else min(lo, a)
+                hi = b if hi is None else max(hi, b)
+        return lo, hi
+
+    def worker_versions(self) -> dict[str, list[str]]:
+        """The software each camera's worker said it runs (its heartbeats)."""
+        if "health_samples" not in self.tables:
+            return {}
+        rows = self.query(
+            "select distinct camera, json_extract(body, '$.version') as v from health_samples "
+            "where session_id = ? and json_valid(body) order by camera",
+            (self.id,),
+        )
+        out: dict[str, list[str]] = {}
+        for r in rows:
+            if r["v"] is not None:
+                out.setdefault(r["camera"], []).append(str(r["v"]))
+        return out
+
+
+# ---------------------------------------------------------------- listing
+
+
+def list_sessions(store_path: str | os.PathLike | None) -> list[dict]:
+    """Every session of the store: site, times, whether it is still open, rows per table."""
+    conn = connect_readonly(store_path)
+    try:
+        conn.execute("begin")
+        present = _tables(conn)
+        if "sessions" not in present:
+            return []
+        counts: dict[int, dict[str, int]] = {}
+        last: dict[int, float] = {}
+        for table in SESSION_TABLES:
+            if table not in present or "session_id" not in _columns(conn, table):
+                continue
+            has_t = "t_s" in _columns(conn, table)
+            sql = (
+                f"select session_id, count(*), {'max(t_s)' if has_t else 'null'} "
+                f"from {table} group by session_id"
+            )
+            for sid, n, t in conn.execute(sql):
+                counts.setdefault(sid, {})[table] = n
+                if t is not None:
+                    last[sid] = max(last.get(sid, t), t)
+        out = []
+        sql = (
+            "select s.*, sites.name as site from sessions s "
+            "left join sites on sites.id = s.site_id order by s.id"
+        )
+        cur = conn.execute(sql)
+        names = [d[0] for d in cur.description]
+        for row in cur:
+            r = dict(zip(names, row, strict=True))
+            out.append(
+                {
+                    "id": r["id"],
+                    "name": r["name"],
+                    "site": r["site"],
+                    "host": r["host"],
+                    "software": r["software"],
+                    "started_s": r["started_s"],
+                    "ended_s": r["ended_s"],
+                    "open": r["ended_s"] is None,
+                    "last_t_s": last.get(r["id"]),
+                    "rows": counts.get(r["id"], {}),
+                }
+            )
+        return out
+    finally:
+        conn.close()
+
+
+def format_sessions(sessions: list[dict], now_s: float) -> str:
+    if not sessions:
+        return "no sessions recorded in this store (the hub records them: `topside hub`)"
+    head = f"{'id':>4}  {'started (UTC)':<20}{'length':>9}  {'state':<7}{'cones':>9}{'pairs':>9}"
+    lines = [head + "  site"]
+    for s in sessions:
+        end = s["ended_s"] if s["ended_s"] is not None else (s["last_t_s"] or s["started_s"])
+        length = _duration(max(0.0, end - s["started_s"]))
+        state = "open" if s["open"] else "ended"
+        rows = s["rows"]
+        started = (_utc(s["started_s"]) or "").replace("T", " ")[:19]
+        lines.append(
+            f"{s['id']:>4}  {started:<20}{length:>9}  {state:<7}"
+            f"{rows.get('cone_offsets', 0):>9}{rows.get('pair_measurements', 0):>9}"
+            f"  {s['site'] or '?'}"
+        )
+        if s["open"] and s["last_t_s"] is not None:
+            lines[-1] += f" (newest row {_duration(max(0.0, now_s - s['last_t_s']))} ago)"
+    return "\n".join(lines)
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    if seconds < 3600:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.2f} h"
+
+
+# ---------------------------------------------------------------- export
+
+
+def export_session(
+    store_path: str | os.PathLike | None,
+    session_id: int | str,
+    out_dir: str | os.PathLike,
+    fmt: str = "csv",
+    progress: Progress | None = None,
+) -> dict:
+    """Writes one session (its tables, site and manifest) into out_dir and returns the manifest.
+
+    out_dir must not exist or be empty. `progress(fraction, text)` is called as rows are
+    written. The store is read through its own read-only connection in one read transaction.
+    """
+    if fmt not in FORMATS:
+        raise SessionError(f"format '{fmt}': use one of {', '.join(FORMATS)}")
+    out = Path(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise SessionError(
+            f"{out}: exists and is not an empty folder; an export is never written over: "
+            "give another --out"
+        )
+    report = progress or (lambda fraction, text: None)
+    private_dir(out.parent)
+    work = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if work.exists():
+        shutil.rmtree(work)
+    private_dir(work)
+    try:
+        with SessionReader(store_path, session_id) as reader:
+            manifest = _write_export(reader, work, fmt, report)
+        files = _hash_files(work)
+        manifest["files"] = files
+        _write_new(work / MANIFEST, json.dumps(manifest, indent=1) + "\n")
+        sums = {k: v["sha256"] for k, v in files.items()}
+        sums[MANIFEST] = sha256_file(work / MANIFEST)
+        _write_new(work / SUMS, "".join(f"{h}  {name}\n" for name, h in sorted(sums.items())))
+        if out.exists():
+            out.rmdir()  # empty, checked above
+        os.rename(work, out)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    report(1.0, f"session {manifest['session']['id']} exported to {out}")
+    return manifest
+
+
+def _write_export(reader: SessionReader, work: Path, fmt: str, report: Progress) -> dict:
+    counts = {t: reader.count(t) for t in reader.tables}  # in the same snapshot as the rows
+    total = max(1, sum(counts.values()))
+    site = reader.site()
+    site_file = None
+    if site is not None and site.get("toml"):
+        site_file = "site.toml"
+        _write_new(work / site_file, site["toml"])
+    first, last = reader.span()
+    s = reader.session
+    manifest: dict = {
+        "format": FORMAT,
+        "exported_at": _utc(datetime.datetime.now(datetime.UTC).timestamp()),
+        "store": str(reader.store_path.resolve()),
+        "session": {
+            "id": s["id"],
+            "name": s["name"],
+            "host": s["host"],
+            "started_s": s["started_s"],
+            "ended_s": s["ended_s"],
+            "started_utc": _utc(s["started_s"]),
+            "ended_utc": _utc(s["ended_s"]),
+            "open": s["ended_s"] is None,
+        },
+        "software": {
+            "recorded_by": s["software"],
+            "workers": reader.worker_versions(),
+            "exported_by": software_version(),
+        },
+        "site": None
+        if site is None
+        else {
+            "id": site["id"],
+            "name": site["name"],
+            "path": site["path"],
+            "dictionary": site["dictionary"],
+            "imported_at": site["imported_at"],
+            "file": site_file,
+            "cones": [c["name"] for c in reader.cones()],
+            "cameras": {
+                c["id"]: {"source": c["source"], "calibration": c["calibration"]}
+                for c in reader.cameras()
+            },
+        },
+        "calibrations": reader.calibrations(),
+        "time_span": {
+            "first_t_s": first,
+            "last_t_s": last,
+            "first_utc": _utc(first),
+            "last_utc": _utc(last),
+            "duration_s": None if first is None else last - first,
+        },
+        "table_format": fmt,
+        "tables": {},
+        "skipped_tables": reader.skipped,
+    }
+    done = 0
+    for table in reader.tables:
+        columns = reader.columns(table)
+        name = f"{table}.{fmt}"
+        report(done / total, f"{table}: {counts[table]} rows")
+        written, blobs = 0, 0
+        with open(private_file(work / name), "w", newline="", encoding="utf-8") as fh:
+            write = _row_writer(fh, fmt, columns)
+            for row in reader.rows(table, columns):
+                if any(isinstance(v, bytes) for v in row):
+                    row, n = _blobs_to_files(row, columns, work, table, written)
+                    blobs += n
+                write(row)
+                written += 1
+                if written % PROGRESS_ROWS == 0:
+                    report((done + written) / total, f"{table}: {written} of {counts[table]}")
+        assert written == counts[table], (table, written, counts[table])  # one snapshot
+        done += written
+        manifest["tables"][table] = {"file": name, "rows": written, "columns": columns}
+        if blobs:
+            manifest["tables"][table]["blob_files"] = blobs
+    return manifest
+
+
+def _row_writer(fh, fmt: str, columns: list[str]) -> Callable[[tuple], None]:
+    if fmt == "csv":
+        writer = csv.writer(fh, lineterminator="\n")
+        writer.writerow(columns)
+        return writer.writerow
+
+    def write_json(row: tuple) -> None:
+        obj = dict(zip(columns, row, strict=True))
+        try:
+            line = json.dumps(obj, allow_nan=False)
+        except ValueError:  # inf: JSON has no such number
+            line = json.dumps({k: _finite(v) for k, v in obj.items()}, allow_nan=False)
+        fh.write(line + "\n")
+
+    return write_json
+
+
+def _finite(v):
+    return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
+def _blobs_to_files(
+    row: tuple, columns: list[str], work: Path, table: str, index: int
+) -> tuple[tuple, int]:
+    """Binary values (a snapshot's JPEG) go to files of their own; the row names the file."""
+    folder = work / table
+    private_dir(folder)
+    out, n = [], 0
+    for col, v in zip(columns, row, strict=True):
+        if isinstance(v, bytes):
+            ext = "jpg" if v[:3] == b"\xff\xd8\xff" else "png" if v[:4] == b"\x89PNG" else "bin"
+            rel = f"{table}/{index + 1:07d}-{col}.{ext}"
+            with open(private_file(work / rel), "wb") as fh:
+                fh.write(v)
+            out.append(rel)
+            n += 1
+        else:
+            out.append(v)
+    return tuple(out), n
+
+
+def _write_new(path: Path, text: str) -> None:
+    with open(private_file(path), "w", newline="", encoding="utf-8") as fh:
+        fh.write(text)
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        while chunk := fh.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _hash_files(folder: Path) -> dict[str, dict]:
+    files = {}
+    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+        rel = path.relative_to(folder).as_posix()
+        files[rel] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
+    return files
+
+
+def format_export(manifest: dict, out: Path) -> str:
+    lines = [f"session {manifest['session']['id']} exported to {out}"]
+    for t in manifest["tables"].values():
+        extra = f" (+{t['blob_files']} files)" if t.get("blob_files") else ""
+        lines.append(f"  {t['file']:<24}{t['rows']:>10} rows{extra}")
+    for table, why in manifest["skipped_tables"].items():
+        lines.append(f"  {table:<24}{'skipped':>10}: {why}")
+    span = manifest["time_span"]
+    if span["first_utc"]:
+        lines.append(
+            f"  time span {span['first_utc']} to {span['last_utc']} "
+            f"({_duration(span['duration_s'])})"
+        )
+    lines.append(f"  {len(manifest['files'])} files hashed (SHA-256) in {MANIFEST} and {SUMS}")
+    if manifest["session"]["open"]:
+        lines.append("  the session is still open: this is what was recorded up to the export")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- verify
+
+
+def verify_export(folder: str | os.PathLike) -> dict:
+    """Checks an export against its manifest: every file there with its SHA-256 and size, no
+    file that is not listed, the row counts, and SHA256SUMS agreeing (the manifest's own hash).
+    Returns {"ok", "folder", "files", "problems"}: each problem one line naming the file."""
+    root = Path(folder)
+    problems: list[str] = []
+    path = root / MANIFEST
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+        files = manifest["files"]
+        tables = manifest["tables"]
+        fmt = manifest["table_format"]
+    except OSError as exc:
+        raise SessionError(f"{path}: cannot read: {exc.strerror} (is {root} an export?)") from None
+    except KeyError as exc:
+        raise SessionError(f"{path}: not a topside export manifest (no {exc})") from None
+    except (ValueError, TypeError) as exc:
+        raise SessionError(f"{path}: not a topside export manifest ({exc})") from None
+    for rel, want in sorted(files.items()):
+        p = root / rel
+        if not p.is_file():
+            problems.append(f"{rel}: missing")
+            continue
+        size = p.stat().st_size
+        if size != want["bytes"]:
+            problems.append(f"{rel}: {size} bytes, the manifest says {want['bytes']}")
+        if sha256_file(p) != want["sha256"]:
+            problems.append(f"{rel}: SHA-256 differs from the manifest's: the file was changed")
+    listed = set(files) | {MANIFEST, SUMS}
+    for p in sorted(q for q in root.rglob("*") if q.is_file()):
+        rel = p.relative_to(root).as_posix()
+        if rel not in listed:
+            problems.append(f"{rel}: not in the manifest")
+    for t in tables.values():
+        p = root / t["file"]
+        if t["file"] in files and p.is_file():
+            n = _count_rows(p, fmt)
+            if n != t["rows"]:
+                problems.append(f"{t['file']}: {n} rows, the manifest says {t['rows']}")
+    problems += _check_sums(root, files)
+    return {"ok": not problems, "folder": str(root), "files": len(files), "problems": problems}
+
+
+def _count_rows(path: Path, fmt: str) -> int:
+    with path.open(newline="", encoding="utf-8", errors="replace") as fh:
+        if fmt == "csv":
+            return max(0, sum(1 for _ in csv.reader(fh)) - 1)
+        return sum(1 for line in fh if line.strip())
+
+
+def _check_sums(root: Path, files: dict) -> list[str]:
+    path = root / SUMS
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except OSError:
+        return [f"{SUMS}: missing"]
+    sums = {}
+    for line in lines:
+        digest, _, name = line.partition("  ")
+        sums[name] = digest
+    problems = []
+    if sums.get(MANIFEST) != sha256_file(root / MANIFEST):
+        problems.append(f"{MANIFEST}: SHA-256 differs from {SUMS}'s: the manifest was changed")
+    for rel, want in files.items():
+        if sums.get(rel) != want["sha256"]:
+            problems.append(f"{SUMS}: {rel} is missing or differs from the manifest")
+    return problems
+
+
+def format_verify(result: dict) -> str:
+    if result["ok"]:
+        return (
+            f"{result['folder']}: OK: {result['files']} files and the manifest match their SHA-256"
+        )
+    lines = [f"{result['folder']}: {len(result['problems'])} problem(s):"]
+    lines += [f"  {p}" for p in result["problems"]]
+    return "\n".join(lines)

@@ -1,0 +1,295 @@
+"""Sessions listed, exported and verified, on a session recorded by real workers and a real hub
+(the sim_session fixture): every row exactly as stored, a manifest whose hashes verify, private
+permissions, a changed file found; tables of later migrations exported, blobs as files; and an
+export that reads one instant while a hub process records beside it, never blocking it."""
+
+import csv
+import hashlib
+import json
+import shutil
+import sqlite3
+import stat
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import sqlite_utils
+import zmq
+
+from console.export import SESSION_TABLES, SessionError, export_session
+from db.record import Recorder
+from tests.cli import topside
+from tests.test_hub import SITE, free_port, meas, start, stop, subscriber
+from worker import protocol
+
+RECORDED = ("cone_offsets", "pair_measurements", "health_samples", "events")
+
+
+def stored_rows(store: Path, table: str) -> list[tuple]:
+    db = sqlite3.connect(store)
+    cols = [r[1] for r in db.execute(f"pragma table_info({table})")]
+    rows = db.execute(f"select * from {table} where session_id = 1 order by t_s, rowid").fetchall()
+    db.close()
+    return cols, rows
+
+
+def mode(path: Path) -> int:
+    return stat.S_IMODE(path.stat().st_mode)
+
+
+@pytest.fixture(scope="module")
+def csv_export(sim_session, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("export") / "session-1"
+    r = topside("export", "1", "--db", sim_session, "--out", out, "--json")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_sessions_lists_the_recorded_session_with_its_rows(sim_session):
+    r = topside("sessions", "--db", sim_session, "--json")
+    assert r.returncode == 0, r.stderr
+    (s,) = json.loads(r.stdout)
+    db = sqlite_utils.Database(sim_session)
+    assert s["id"] == 1 and s["site"] == "demo c2-p5" and s["open"]
+    assert s["rows"] == {t: db[t].count for t in RECORDED}
+    assert s["rows"]["cone_offsets"] > 100 and s["rows"]["pair_measurements"] > 50
+    text = topside("sessions", "--db", sim_session).stdout
+    assert "demo c2-p5" in text and "open" in text
+
+
+def test_the_csv_export_holds_every_row_exactly_and_its_manifest_verifies(sim_session, csv_export):
+    manifest = json.loads((csv_export / "manifest.json").read_text())
+    assert list(manifest["tables"]) == list(RECORDED)
+    assert manifest["skipped_tables"] == {
+        "alarms": "not in this store",
+        "snapshots": "not in this store",
+    }
+    for table in RECORDED:
+        cols, rows = stored_rows(sim_session, table)
+        with (csv_export / f"{table}.csv").open(newline="") as fh:
+            got = list(csv.reader(fh))
+        assert got[0] == cols
+        assert len(got) - 1 == len(rows) == manifest["tables"][table]["rows"]
+        for have, want in zip(got[1:], rows, strict=True):
+            for text, value in zip(have, want, strict=True):
+                if value is None:
+                    assert text == ""
+                elif isinstance(value, float):
+                    assert float(text) == value  # the shortest repr: exact
+                else:
+                    assert text == str(value)
+
+    db = sqlite_utils.Database(sim_session)
+    session = db["sessions"].get(1)
+    site = db["sites"].get(session["site_id"])
+    assert (csv_export / "site.toml").read_text() == site["toml"]
+    assert set(manifest["calibrations"]) == {"stern-a", "drone-a", "drone-d1", "drone-d2"}
+    cal = manifest["calibrations"]["stern-a"]
+    assert cal["image_size_px"] == [936, 594] and len(cal["K"]) == 3
+    assert manifest["site"]["cameras"]["stern-a"]["source"].startswith("sim://c2-p5?")
+    assert manifest["session"]["started_s"] == session["started_s"]
+    assert manifest["software"]["recorded_by"] == session["software"]
+    assert set(manifest["software"]["workers"]) == set(manifest["calibrations"])
+    first = min(db.execute(f"select min(t_s) from {t}").fetchone()[0] for t in RECORDED)
+    last = max(db.execute(f"select max(t_s) from {t}").fetchone()[0] for t in RECORDED)
+    assert manifest["time_span"]["first_t_s"] == first
+    assert manifest["time_span"]["last_t_s"] == last
+
+    names = {p.relative_to(csv_export).as_posix() for p in csv_export.rglob("*")}
+    assert names == {*manifest["files"], "manifest.json", "SHA256SUMS"}
+    for name, f in manifest["files"].items():
+        data = (csv_export / name).read_bytes()
+        assert hashlib.sha256(data).hexdigest() == f["sha256"] and len(data) == f["bytes"]
+    assert mode(csv_export) == 0o700
+    assert {mode(p) for p in csv_export.iterdir()} == {0o600}
+    assert {mode(p) for p in sim_session.parent.glob("topside.sqlite*")} == {0o600}
+
+    r = topside("verify", csv_export)
+    assert r.returncode == 0 and "OK: 5 files and the manifest" in r.stdout, r.stdout + r.stderr
+
+
+def test_a_jsonl_export_keeps_nulls_and_numbers_and_reports_its_progress(sim_session, tmp_path):
+    calls: list[tuple[float, str]] = []
+    manifest = export_session(
+        sim_session, "last", tmp_path / "j", "jsonl", lambda f, text: calls.append((f, text))
+    )
+    assert manifest["table_format"] == "jsonl"
+    fractions = [f for f, _ in calls]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0 and len(calls) >= 5
+    assert any(text.startswith("pair_measurements:") for _, text in calls)
+    for table in RECORDED:
+        cols, rows = stored_rows(sim_session, table)
+        lines = (tmp_path / "j" / f"{table}.jsonl").read_text().splitlines()
+        assert [json.loads(line) for line in lines] == [
+            dict(zip(cols, r, strict=True)) for r in rows
+        ]
+    assert topside("verify", tmp_path / "j").returncode == 0
+
+
+def test_verify_names_a_changed_a_missing_and_an_unlisted_file(csv_export, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(csv_export, bad)
+    path = bad / "cone_offsets.csv"
+    data = bytearray(path.read_bytes())
+    data[-10] = ord("7") if data[-10] != ord("7") else ord("8")  # one digit of one offset
+    path.write_bytes(bytes(data))
+    (bad / "events.csv").unlink()
+    (bad / "notes.txt").write_text("added later\n")
+    r = topside("verify", bad, "--json")
+    assert r.returncode == 1
+    problems = json.loads(r.stdout)["problems"]
+    assert "cone_offsets.csv: SHA-256 differs from the manifest's: the file was changed" in problems
+    assert "events.csv: missing" in problems
+    assert "notes.txt: not in the manifest" in problems
+
+    edited = tmp_path / "edited"
+    shutil.copytree(csv_export, edited)
+    m = json.loads((edited / "manifest.json").read_text())
+    m["tables"]["events"]["rows"] += 1  # someone "fixes" a count
+    (edited / "manifest.json").write_text(json.dumps(m, indent=1) + "\n")
+    r = topside("verify", edited)
+    assert r.returncode == 1
+    assert "manifest.json: SHA-256 differs from SHA256SUMS's" in r.stdout
+    assert "events.csv:" in r.stdout and "the manifest says" in r.stdout
+
+
+def test_export_refuses_a_used_folder_an_unknown_session_and_a_missing_store(
+    sim_session, csv_export, tmp_path
+):
+    r = topside("export", "1", "--db", sim_session, "--out", csv_export)
+    assert r.returncode == 2 and "exists and is not an empty folder" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    r = topside("export", "9", "--db", sim_session, "--out", tmp_path / "x")
+    assert r.returncode == 2 and "no session 9" in r.stderr and "topside sessions" in r.stderr
+    r = topside("export", "1", "--db", tmp_path / "none.sqlite", "--out", tmp_path / "y")
+    assert r.returncode == 2 and "no such store" in r.stderr and "--db" in r.stderr
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    assert not list(tmp_path.glob(".*partial*"))
+
+
+def test_tables_of_later_migrations_are_exported_and_their_images_become_files(
+    sim_session, tmp_path
+):
+    """The snapshots (JPEG per camera) and alarms tables come with later migrations: a store
+    that has them gets them exported, whatever their columns."""
+    store = tmp_path / "later.sqlite"
+    shutil.copy(sim_session, store)
+    db = sqlite_utils.Database(store)
+    image = np.zeros((60, 80, 3), np.uint8)
+    cv2.putText(image, "A", (20, 50), cv2.FONT_HERSHEY_SIMPLEX, 1.5, (255, 255, 255), 2)
+    jpeg = cv2.imencode(".jpg", image)[1].tobytes()
+    t0 = db.execute("select min(t_s) from cone_offsets").fetchone()[0]
+    db["snapshots"].insert_all(
+        {"session_id": 1, "t_s": t0 + k, "camera": "stern-a", "jpeg": jpeg} for k in range(3)
+    )
+    db["alarms"].insert({"session_id": 1, "t_s": t0 + 1.5, "kind": "lost", "text": "cone A"})
+    manifest = export_session(store, 1, tmp_path / "out")
+    assert list(manifest["tables"]) == [t for t in SESSION_TABLES]
+    assert manifest["skipped_tables"] == {}
+    assert manifest["tables"]["snapshots"]["blob_files"] == 3
+    with (tmp_path / "out" / "snapshots.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["camera"] for r in rows] == ["stern-a"] * 3
+    for r in rows:
+        back = cv2.imread(str(tmp_path / "out" / r["jpeg"]))
+        assert back.shape == image.shape and (tmp_path / "out" / r["jpeg"]).read_bytes() == jpeg
+    assert topside("verify", tmp_path / "out").returncode == 0
+
+
+def test_an_export_reads_one_instant_while_the_recorder_writes(sim_session, tmp_path):
+    """Rows the recorder commits during an export (between two of its tables) are not in it,
+    and the write goes through at once: the export's read transaction blocks nobody."""
+    store = tmp_path / "busy.sqlite"
+    shutil.copy(sim_session, store)
+    before = {t: sqlite_utils.Database(store)[t].count for t in RECORDED}
+    writer = sqlite_utils.Database(store)
+    writer.execute("PRAGMA journal_mode=WAL")
+    recorder = Recorder(writer, 1)
+    results = []
+
+    def progress(fraction: float, text: str) -> None:
+        if text.startswith("pair_measurements") and not results:  # cone_offsets is written
+            for k in range(500):
+                recorder.event(1e9 + k, "test", "test", f"written during the export {k}")
+            results.append(recorder.flush())
+
+    manifest = export_session(store, 1, tmp_path / "out", progress=progress)
+    (flushed,) = results
+    assert flushed.error is None and flushed.written == 500
+    assert sqlite_utils.Database(store)["events"].count == before["events"] + 500
+    assert {t: manifest["tables"][t]["rows"] for t in RECORDED} == before
+    assert "written during the export" not in (tmp_path / "out" / "events.csv").read_text()
+
+
+def test_an_export_while_a_hub_process_records_never_blocks_it(tmp_path):
+    """A hub process records measurements sent over ZeroMQ; an export holds its read
+    transaction open for a second in the middle (in its progress callback): the hub goes on
+    committing meanwhile, reports no store error, and the export holds the rows of one instant."""
+    ports = {"p1": free_port(), "p2": free_port(), "hub": free_port()}
+    (tmp_path / "site.toml").write_text(SITE.format(**ports))
+    from db.site import parse_site
+
+    site = parse_site(tmp_path / "site.toml", check_files=False)
+    store, publish = tmp_path / "store.sqlite", f"tcp://127.0.0.1:{ports['hub']}"
+    ctx = zmq.Context.instance()
+    pubs = {}
+    for cam, key in (("cam1", "p1"), ("cam2", "p2")):
+        pubs[cam] = ctx.socket(zmq.PUB)
+        pubs[cam].setsockopt(zmq.LINGER, 0)
+        pubs[cam].bind(f"tcp://127.0.0.1:{ports[key]}")
+    sending = threading.Event()
+    sending.set()
+
+    def send() -> None:
+        k = 0
+        while sending.is_set():
+            t = time.time()
+            for cam in ("cam1", "cam2"):
+                pubs[cam].send_multipart(meas(cam, k, t, (0.1, -0.2, 1.5 + 0.001 * (k % 50))))
+            k += 1
+            time.sleep(1 / 30)
+
+    hub = start(site, store, publish)
+    sender = threading.Thread(target=send, daemon=True)
+    sender.start()
+    try:
+        deadline = time.monotonic() + 20
+        while sqlite_utils.Database(store)["cone_offsets"].count < 30:
+            assert time.monotonic() < deadline, "the hub recorded nothing"
+            time.sleep(0.2)
+        during: list[int] = []
+
+        def hold(fraction: float, text: str) -> None:
+            if not during:
+                n0 = sqlite_utils.Database(store)["pair_measurements"].count
+                time.sleep(1.0)
+                during.append(sqlite_utils.Database(store)["pair_measurements"].count - n0)
+
+        manifest = export_session(store, 1, tmp_path / "out", progress=hold)
+        session = subscriber(publish, b"session.")
+        body = protocol.decode(session.recv_multipart()).body
+        session.close(0)
+    finally:
+        sending.clear()
+        sender.join(5)
+        stop(hub)
+        for s in pubs.values():
+            s.close(0)
+    assert during[0] >= 30  # two cameras at 30 Hz for a second, committed while it read
+    assert body["last_error"] is None and body["rows_pending"] < 1000
+    after = sqlite_utils.Database(store)
+    assert manifest["tables"]["pair_measurements"]["rows"] < after["pair_measurements"].count
+    # One instant: the export's cone rows are the first ones of the table, none missing.
+    exported = manifest["tables"]["cone_offsets"]["rows"]
+    first = [r["t_s"] for r in after["cone_offsets"].rows_where(order_by="t_s", limit=exported)]
+    with (tmp_path / "out" / "cone_offsets.csv").open(newline="") as fh:
+        assert [float(r["t_s"]) for r in csv.DictReader(fh)] == first
+    assert topside("verify", tmp_path / "out").returncode == 0
+
+
+def test_export_session_refuses_a_format_it_does_not_write(sim_session, tmp_path):
+    with pytest.raises(SessionError, match="format 'xml'"):
+        export_session(sim_session, 1, tmp_path / "x", "xml")
