@@ -23,8 +23,9 @@ from worker.sim.scenarios import CAMERA_MODELS, SCENARIOS
 from worker.sources import SourceError
 
 EPILOG = f"""
-The store: the commands that read or write it (site import, calibrate, hub) take --db PATH, else
-${DB_ENV}, else ./{DEFAULT_DB}. Commands that print figures take --json for scripts.
+The store: the commands that read or write it (site import, calibrate, hub, sessions, export,
+report, decay) take --db PATH, else ${DB_ENV}, else ./{DEFAULT_DB}.
+Commands that print figures take --json for scripts.
 Vessel axes throughout: x to port, y astern, z up; offsets in metres.
 """
 
@@ -714,7 +715,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, help="keep the site, store and logs here (default: a temporary folder)"
     )
 
-    ses = add(
+    add(
         "sessions",
         cmd_sessions,
         "list the recorded sessions of the store",
@@ -723,7 +724,6 @@ def build_parser() -> argparse.ArgumentParser:
         "rows and its site. Read-only: safe while the hub records.",
         uses_store=True,
     )
-    del ses
 
     exp = add(
         "export",
@@ -788,9 +788,11 @@ def build_parser() -> argparse.ArgumentParser:
     dc.add_argument("--cone", required=True, metavar="X", help="the cone (as in the site file)")
     dc.add_argument("--axis", required=True, choices=("x", "y", "z"), help="vessel axis")
     dc.add_argument(
-        "--start-s", type=float, help="from this many seconds after the cone's first row"
+        "--start-s", type=float, metavar="S", help="from S seconds after the cone's first row"
     )
-    dc.add_argument("--end-s", type=float, help="up to this many seconds after its first row")
+    dc.add_argument(
+        "--end-s", type=float, metavar="S", help="up to S seconds after the cone's first row"
+    )
     dc.add_argument(
         "--pairs",
         action="store_true",
@@ -801,7 +803,8 @@ def build_parser() -> argparse.ArgumentParser:
     dc.add_argument(
         "--plot",
         type=Path,
-        help="the plot's PNG file (default decay-SESSION-CONE-AXIS.png here)",
+        metavar="PNG",
+        help="where to write the plot (default ./decay-SESSION-CONE-AXIS.png)",
     )
 
     from worker.run import add_arguments as worker_arguments

@@ -30,8 +30,9 @@ FORMATS = ("csv", "jsonl")
 FORMAT = "topside-session-export/1"
 MANIFEST = "manifest.json"
 SUMS = "SHA256SUMS"  # the same hashes for `sha256sum -c`, the manifest's own among them
-# The session tables, in the order they are exported; a table the store does not have (one
-# from a later migration, in an older store) is skipped and said so in the manifest.
+# The session tables, in the order they are exported, then any other table with a session_id
+# column (of a later migration); one the store does not have (an older store) is skipped and
+# said so in the manifest.
 SESSION_TABLES = (
     "cone_offsets",
     "pair_measurements",
@@ -98,13 +99,14 @@ class SessionReader:
             self.id = int(self.session["id"])
             self.tables: list[str] = []
             self.skipped: dict[str, str] = {}
-            for table in SESSION_TABLES:
+            later = sorted(present - set(SESSION_TABLES) - {"sessions"})
+            for table in (*SESSION_TABLES, *later):
                 if table not in present:
                     self.skipped[table] = "not in this store"
-                elif "session_id" not in _columns(self.conn, table):
-                    self.skipped[table] = "has no session_id column"
-                else:
+                elif "session_id" in _columns(self.conn, table):
                     self.tables.append(table)
+                elif table in SESSION_TABLES:
+                    self.skipped[table] = "has no session_id column"
         except BaseException:
             self.close()
             raise
@@ -454,7 +456,8 @@ def _write_export(reader: SessionReader, work: Path, fmt: str, report: Progress)
                 written += 1
                 if written % PROGRESS_ROWS == 0:
                     report((done + written) / total, f"{table}: {written} of {counts[table]}")
-        assert written == counts[table], (table, written, counts[table])  # one snapshot
+        if written != counts[table]:  # cannot be, in one read transaction
+            raise RuntimeError(f"{table}: counted {counts[table]} rows but read {written}")
         done += written
         manifest["tables"][table] = {"file": name, "rows": written, "columns": columns}
         if blobs:

@@ -26,6 +26,7 @@ def sim_session(tmp_path_factory) -> Path:
     store holds 4 s of tracked cones. The store."""
     import sqlite3
     import time
+    from contextlib import closing
 
     from console.demo import Processes, free_port, write_live_site
     from db.site import parse_site
@@ -47,14 +48,14 @@ def sim_session(tmp_path_factory) -> Path:
             time.sleep(0.5)
             if not store.exists():
                 continue
-            try:
-                db = sqlite3.connect(f"file:{store}?mode=ro", uri=True)
-                rows = db.execute("select count(*) from cone_offsets").fetchone()[0]
-                cams = db.execute("select count(distinct camera) from pair_measurements")
-                n_cams = cams.fetchone()[0]
-                db.close()
-            except sqlite3.Error:  # the hub is still making its tables
-                continue
+            # Closed at once: a reader still open when the hub stops keeps the WAL beside it.
+            with closing(sqlite3.connect(f"file:{store}?mode=ro", uri=True)) as db:
+                try:
+                    rows = db.execute("select count(*) from cone_offsets").fetchone()[0]
+                    sql = "select count(distinct camera) from pair_measurements"
+                    n_cams = db.execute(sql).fetchone()[0]
+                except sqlite3.Error:  # the hub is still making its tables
+                    continue
             if rows >= 4 * 40 and n_cams == 4:  # 4 cones, 40 epochs at 10 fps
                 break
     finally:

@@ -11,6 +11,7 @@ import sqlite3
 import stat
 import threading
 import time
+from contextlib import closing
 from pathlib import Path
 
 import cv2
@@ -34,6 +35,13 @@ def stored_rows(store: Path, table: str) -> list[tuple]:
     rows = db.execute(f"select * from {table} where session_id = 1 order by t_s, rowid").fetchall()
     db.close()
     return cols, rows
+
+
+def copy_store(source: Path, target: Path) -> Path:
+    """A store copied whole, its WAL too (SQLite's backup)."""
+    with closing(sqlite3.connect(source)) as src, closing(sqlite3.connect(target)) as dst:
+        src.backup(dst)
+    return target
 
 
 def mode(path: Path) -> int:
@@ -173,10 +181,9 @@ def test_export_refuses_a_used_folder_an_unknown_session_and_a_missing_store(
 def test_tables_of_later_migrations_are_exported_and_their_images_become_files(
     sim_session, tmp_path
 ):
-    """The snapshots (JPEG per camera) and alarms tables come with later migrations: a store
-    that has them gets them exported, whatever their columns."""
-    store = tmp_path / "later.sqlite"
-    shutil.copy(sim_session, store)
+    """The snapshots (JPEG per camera) and alarms tables come with later migrations, and more
+    may: a store that has them gets them exported, whatever their columns."""
+    store = copy_store(sim_session, tmp_path / "later.sqlite")
     db = sqlite_utils.Database(store)
     image = np.zeros((60, 80, 3), np.uint8)
     cv2.putText(image, "A", (20, 50), cv2.FONT_HERSHEY_SIMPLEX, 1.5, (255, 255, 255), 2)
@@ -186,8 +193,9 @@ def test_tables_of_later_migrations_are_exported_and_their_images_become_files(
         {"session_id": 1, "t_s": t0 + k, "camera": "stern-a", "jpeg": jpeg} for k in range(3)
     )
     db["alarms"].insert({"session_id": 1, "t_s": t0 + 1.5, "kind": "lost", "text": "cone A"})
+    db["tide_samples"].insert({"session_id": 1, "t_s": t0, "level_m": 1.25})  # nobody knows it
     manifest = export_session(store, 1, tmp_path / "out")
-    assert list(manifest["tables"]) == [t for t in SESSION_TABLES]
+    assert list(manifest["tables"]) == [*SESSION_TABLES, "tide_samples"]
     assert manifest["skipped_tables"] == {}
     assert manifest["tables"]["snapshots"]["blob_files"] == 3
     with (tmp_path / "out" / "snapshots.csv").open(newline="") as fh:
@@ -202,8 +210,7 @@ def test_tables_of_later_migrations_are_exported_and_their_images_become_files(
 def test_an_export_reads_one_instant_while_the_recorder_writes(sim_session, tmp_path):
     """Rows the recorder commits during an export (between two of its tables) are not in it,
     and the write goes through at once: the export's read transaction blocks nobody."""
-    store = tmp_path / "busy.sqlite"
-    shutil.copy(sim_session, store)
+    store = copy_store(sim_session, tmp_path / "busy.sqlite")
     before = {t: sqlite_utils.Database(store)[t].count for t in RECORDED}
     writer = sqlite_utils.Database(store)
     writer.execute("PRAGMA journal_mode=WAL")
@@ -260,6 +267,10 @@ def test_an_export_while_a_hub_process_records_never_blocks_it(tmp_path):
         while sqlite_utils.Database(store)["cone_offsets"].count < 30:
             assert time.monotonic() < deadline, "the hub recorded nothing"
             time.sleep(0.2)
+        files = {q.name: mode(q) for q in tmp_path.glob("store.sqlite*")}
+        assert files == dict.fromkeys(
+            ("store.sqlite", "store.sqlite-wal", "store.sqlite-shm"), 0o600
+        )
         during: list[int] = []
 
         def hold(fraction: float, text: str) -> None:
