@@ -213,7 +213,7 @@ def truth_from_sim(data: SessionData) -> tuple[SessionTruth | None, str]:
     sim://SCENARIO?...&epoch=E of one scenario, frame rate and epoch; else (None, why not)."""
     from worker.sim.bundle import truth_at
     from worker.sim.scenarios import SCENARIOS
-    from worker.sources import SourceError, parse_source, sim_scene_s, sim_tick
+    from worker.sources import DEFAULT_SIM_FPS, SourceError, parse_source, sim_scene_s, sim_tick
 
     if not data.cameras:
         return None, "the session's site has no cameras"
@@ -232,7 +232,11 @@ def truth_from_sim(data: SessionData) -> tuple[SessionTruth | None, str]:
             )
         try:
             clocks.add(
-                (spec.target, float(spec.options.get("fps", 30)), float(spec.options["epoch"]))
+                (
+                    spec.target,
+                    float(spec.options.get("fps", DEFAULT_SIM_FPS)),
+                    float(spec.options["epoch"]),
+                )
             )
         except ValueError:
             return None, f"camera {cam['id']}: fps or epoch of {cam['source']} is not a number"
@@ -292,15 +296,18 @@ def score(data: SessionData, st: SessionTruth) -> tuple[ConeEvaluation, Errors]:
             f"no row of session {data.session['id']} matches the truth of {st.label}: is it the "
             "truth of this recording?"
         )
-    ev = score_cones(
-        measured,
-        derived,
-        heading,
-        qualities,
-        st.truth,
-        where=f"session {data.session['id']}",
-        truth_where=st.label,
-    )
+    try:
+        ev = score_cones(
+            measured,
+            derived,
+            heading,
+            qualities,
+            st.truth,
+            where=f"session {data.session['id']}",
+            truth_where=st.label,
+        )
+    except EvalError as exc:
+        raise SessionError(str(exc)) from None
     for name in sorted(monitored):
         c = data.cones.get(name)
         if c is None or name not in truth:
@@ -346,6 +353,7 @@ def with_gaps(t: np.ndarray, y: np.ndarray, gap_s: float):
 
 
 def gap_s_of(t: np.ndarray) -> float:
+    """Rows further apart than this are a gap: 5 of their usual spacing, at least 1 s."""
     if t.size < 3:
         return 1.0
     return max(1.0, 5.0 * float(np.median(np.diff(t))))
@@ -374,9 +382,9 @@ class TimeAxis:
 
 
 def _line(ax, axis: TimeAxis, t, y, **kw) -> None:
-    t, y = thin(np.asarray(t), np.asarray(y))
-    gap = gap_s_of(t)
-    t, y = with_gaps(t, y, gap)
+    t = np.asarray(t)
+    gap = gap_s_of(t)  # of the rows as recorded, before thinning
+    t, y = with_gaps(*thin(t, np.asarray(y)), gap)
     ax.plot(axis.x(t), y, linewidth=kw.pop("linewidth", 1.0), **kw)
 
 

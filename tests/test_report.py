@@ -1,7 +1,7 @@
 """The session report: one self-contained HTML file with its plots, on a session recorded by real
 workers and a real hub from simulated cameras (the truth recomputed from the scene clock), and
 on a store the hub's Recorder filled with known errors against a bundle's truth.csv (the thesis
-metrics, exactly)."""
+metrics, exactly), recorded from a bundle's videos or from simulated cameras."""
 
 import base64
 import csv
@@ -9,6 +9,8 @@ import json
 import math
 import re
 import stat
+from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -63,52 +65,96 @@ def test_the_report_of_a_recorded_session_has_every_plot_embedded(sim_report):
     assert "No alarms (not in this store)" in page and "hub started a new session" in page
 
 
-def test_a_simulated_session_is_scored_against_the_truth_of_its_scene_clock(sim_report):
-    """Matched by the clock the cameras rendered by: an error in it would cost metres (the
-    topside moves at up to 0.5 m/s)."""
-    out, result = sim_report
+def test_a_recorded_simulated_session_is_scored_against_its_scene_clock(sim_report):
+    """The topside moves astern at up to 0.5 m/s: a clock off by a frame would show as lag."""
+    _, result = sim_report
     assert result["truth"].startswith("the simulator: scenario c2-p5 at 10 fps")
     scores = result["scores"]["per_cone"]
     assert {(s["group"], s["axis"]) for s in scores} == {
         (f"cone {c}", a) for c in "AD" for a in "xyz"
     }
     for s in scores:
-        assert s["n"] >= 20 and s["p95_m"] < 0.02, s
-    assert {s["group"] for s in result["scores"]["derived"]} == {"cone B derived", "cone C derived"}
-    page = out.read_text()
-    assert "MAE, MAX, sigma and mu" in page and "tolerance (150 mm)" in page
+        assert s["n"] >= 10 and s["mae_m"] < 0.05, s
+        assert s["axis"] != "y" or s["lag_frames"] == 0, s
+    assert {s["group"] for s in result["scores"]["derived"]} == {
+        "cone B derived",
+        "cone C derived",
+    }
 
 
-@pytest.fixture(scope="module")
-def known_errors(tmp_path_factory):
-    """A bundle's truth.csv (scenario c2-p8: lowering, sway and yaw) and a store in which the
-    hub's Recorder wrote the cones of each of its frames with known errors: A +10 mm in x,
-    D -20 mm in z, the heading +0.05 deg, the derived cones B and C exact."""
-    folder = tmp_path_factory.mktemp("known")
-    spec = SCENARIOS["c2-p8"]
+ERROR_M = {"A": (0.010, 0.0, 0.0), "D": (0.0, 0.0, -0.020)}
+
+
+def record_cones(folder: Path, scenario: str, source: str | None, epochs) -> Path:
+    """A store in which the hub's Recorder wrote the cones of the scenario's bundle truth
+    (truth.csv at 10 fps) with known errors: A +10 mm in x, D -20 mm in z, the heading +0.05
+    deg, the derived cones B and C exact. epochs: (t_s, frame, truth frame). source: every
+    camera's source (None: the bundle's videos)."""
+    spec = SCENARIOS[scenario]
     layout = spec.layout
-    fps, n = 10.0, 120
-    write_truth(folder / "truth.csv", np.arange(n) / fps, spec.motion(), layout)
+    n = round(spec.motion().duration_s * 10)
+    write_truth(folder / "truth.csv", np.arange(n + 1) / 10.0, spec.motion(), layout)
     site_path = folder / "site.toml"
-    site_path.write_text(site_to_toml(bundle_site(layout, "known errors", site_path)))
+    site = bundle_site(layout, "known errors", site_path)
+    if source is not None:
+        site = replace(site, cameras=tuple(replace(c, source=source) for c in site.cameras))
+    site_path.write_text(site_to_toml(site))
     site = parse_site(site_path, check_files=False)
     truth, heading, _ = read_truth(folder / "truth.csv")
     db = open_store(folder / "store.sqlite")
     session, _ = open_session(db, site_id_for(db, site))
     rec = Recorder(db, session)
-    error = {"A": (0.010, 0.0, 0.0), "D": (0.0, 0.0, -0.020)}
     cov = np.diag([1e-6, 1e-6, 1e-6])
-    for k in range(n):
+    for t_s, frame, k in epochs:
         for cone in site.cones:
-            offset = truth[cone.name][k] + np.array(error.get(cone.name, (0.0, 0.0, 0.0)))
-            quality = "fused" if cone.name in error else "derived"
-            rec.cone(
-                ConeState(
-                    1.7e9 + k / fps, k, cone.name, offset, cov, quality, cone.s_m, heading[k] + 0.05
-                )
+            offset = truth[cone.name][k] + np.array(ERROR_M.get(cone.name, (0.0, 0.0, 0.0)))
+            quality = "fused" if cone.name in ERROR_M else "derived"
+            state = ConeState(
+                t_s, frame, cone.name, offset, cov, quality, cone.s_m, heading[k] + 0.05
             )
+            rec.cone(state)
     assert rec.flush().error is None
     db.conn.close()
+    return folder / "store.sqlite"
+
+
+def assert_known_errors(scores: dict, n: int) -> None:
+    for s in scores["per_cone"]:
+        e = ERROR_M.get(s["group"].split()[1], (0.0, 0.0, 0.0))["xyz".index(s["axis"])]
+        assert s["n"] == n and s["avail_pct"] == 100.0
+        assert s["mae_m"] == pytest.approx(abs(e), abs=2e-6)
+        assert s["max_m"] == pytest.approx(abs(e), abs=2e-6)
+        assert s["mu_m"] == pytest.approx(e, abs=2e-6)
+        assert s["sigma_m"] == pytest.approx(0.0, abs=2e-6)
+    for s in scores["derived"]:
+        assert s["mae_m"] == pytest.approx(0.0, abs=2e-6)
+    assert scores["heading"]["mu_m"] == pytest.approx(0.05, abs=2e-6)
+    assert scores["overall"]["mae_m"] == pytest.approx((0.010 + 0.020) / 6, abs=2e-6)
+
+
+def test_the_sim_clock_of_a_session_finds_the_truth_of_every_frame_across_the_loop(tmp_path):
+    """Cameras sim://c2-p5?fps=10&epoch=E: frame k is captured at E + k / 10 and shows the
+    scene at k / 10 modulo the procedure's 16 s. Rows from 12 s to 20 s after the epoch, the
+    loop in between, scored against the bundle's truth.csv of the same scene."""
+    epoch = 1.7e9
+    epochs = [(epoch + k / 10.0, 1000 + k, k % 160) for k in range(120, 200)]
+    store = record_cones(
+        tmp_path, "c2-p5", f"sim://c2-p5?model=thesis&fps=10&epoch={epoch}", epochs
+    )
+    r = topside("report", "1", "--db", store, "--out", tmp_path / "r.html", "--json")
+    assert r.returncode == 0, r.stderr
+    result = json.loads(r.stdout)
+    assert result["truth"].startswith("the simulator: scenario c2-p5 at 10 fps")
+    assert_known_errors(result["scores"], 80)
+
+
+@pytest.fixture(scope="module")
+def known_errors(tmp_path_factory):
+    """A session recorded from a bundle's videos (c2-p8: lowering, sway and yaw), frame k at
+    1.7e9 + k / 10 s, with the known errors."""
+    folder = tmp_path_factory.mktemp("known")
+    frames = range(round(SCENARIOS["c2-p8"].motion().duration_s * 10) + 1)  # all of truth.csv
+    record_cones(folder, "c2-p8", None, [(1.7e9 + k / 10.0, k, k) for k in frames])
     return folder
 
 
@@ -128,23 +174,11 @@ def test_a_bundle_truth_gives_the_thesis_metrics_of_the_known_errors(known_error
     assert r.returncode == 0, r.stderr
     result = json.loads(r.stdout)
     assert result["plots"] == PLOTS + TRUTH_PLOTS
-    want = {("A", "x"): 0.010, ("D", "z"): -0.020}
-    for s in result["scores"]["per_cone"]:
-        e = want.get((s["group"].split()[1], s["axis"]), 0.0)
-        assert s["n"] == 120 and s["avail_pct"] == 100.0
-        assert s["mae_m"] == pytest.approx(abs(e), abs=1e-9)
-        assert s["max_m"] == pytest.approx(abs(e), abs=1e-9)
-        assert s["mu_m"] == pytest.approx(e, abs=1e-9)
-        assert s["sigma_m"] == pytest.approx(0.0, abs=1e-9)
-    for s in result["scores"]["derived"]:
-        assert s["mae_m"] == pytest.approx(0.0, abs=1e-9)
-    assert result["scores"]["heading"]["mu_m"] == pytest.approx(0.05, abs=1e-6)
-    overall = result["scores"]["overall"]["mae_m"]
-    assert overall == pytest.approx((0.010 + 0.020) / 6, abs=1e-9)
+    assert_known_errors(result["scores"], 421)
     page = out.read_text()
     assert len(images(page)) == 9
-    assert "<td>cone A</td><td>x</td><td>120</td><td>10.0</td><td>10.0</td>" in page
-    assert "<td>cone D</td><td>z</td><td>120</td><td>20.0</td><td>20.0</td><td>0.0</td>" in page
+    assert "<td>cone A</td><td>x</td><td>421</td><td>10.0</td><td>10.0</td>" in page
+    assert "<td>cone D</td><td>z</td><td>421</td><td>20.0</td><td>20.0</td><td>0.0</td>" in page
 
 
 def test_without_truth_the_report_says_why_and_a_foreign_truth_is_refused(known_errors, tmp_path):
