@@ -37,9 +37,9 @@ SESSION_TABLES = (
     "cone_offsets",
     "pair_measurements",
     "health_samples",
-    "alarms",
+    "alarm_log",  # every transition of every alarm (m006)
     "events",
-    "snapshots",
+    "snapshots",  # a JPEG per camera now and then (m005)
 )
 PROGRESS_ROWS = 2000  # progress is reported this often
 Progress = Callable[[float, str], None]
@@ -267,9 +267,10 @@ def list_sessions(store_path: str | os.PathLike | None) -> list[dict]:
             return []
         counts: dict[int, dict[str, int]] = {}
         last: dict[int, float] = {}
-        for table in SESSION_TABLES:
-            if table not in present or "session_id" not in _columns(conn, table):
-                continue
+        tables = [t for t in SESSION_TABLES if t in present and "session_id" in _columns(conn, t)]
+        for (sid,) in conn.execute("select id from sessions"):
+            counts[sid] = dict.fromkeys(tables, 0)
+        for table in tables:
             has_t = "t_s" in _columns(conn, table)
             sql = (
                 f"select session_id, count(*), {'max(t_s)' if has_t else 'null'} "
@@ -368,10 +369,9 @@ def export_session(
     try:
         with SessionReader(store_path, session_id) as reader:
             manifest = _write_export(reader, work, fmt, report)
-        files = _hash_files(work)
-        manifest["files"] = files
+        manifest["files"] = _hash_files(work, manifest["tables"])
         _write_new(work / MANIFEST, json.dumps(manifest, indent=1) + "\n")
-        sums = {k: v["sha256"] for k, v in files.items()}
+        sums = {f["path"]: f["sha256"] for f in manifest["files"]}
         sums[MANIFEST] = sha256_file(work / MANIFEST)
         _write_new(work / SUMS, "".join(f"{h}  {name}\n" for name, h in sorted(sums.items())))
         if out.exists():
@@ -519,11 +519,16 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def _hash_files(folder: Path) -> dict[str, dict]:
-    files = {}
+def _hash_files(folder: Path, tables: dict[str, dict]) -> list[dict]:
+    """Every file of the export: its path, SHA-256 and size; a table's file with its rows."""
+    by_file = {t["file"]: (name, t["rows"]) for name, t in tables.items()}
+    files = []
     for path in sorted(p for p in folder.rglob("*") if p.is_file()):
         rel = path.relative_to(folder).as_posix()
-        files[rel] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
+        entry = {"path": rel, "sha256": sha256_file(path), "bytes": path.stat().st_size}
+        if rel in by_file:
+            entry["table"], entry["rows"] = by_file[rel]
+        files.append(entry)
     return files
 
 
@@ -558,7 +563,7 @@ def verify_export(folder: str | os.PathLike) -> dict:
     path = root / MANIFEST
     try:
         manifest = json.loads(path.read_text(encoding="utf-8"))
-        files = manifest["files"]
+        files = {f["path"]: f for f in manifest["files"]}
         tables = manifest["tables"]
         fmt = manifest["table_format"]
     except OSError as exc:

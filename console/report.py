@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from console.alarms import HIGH, INFO, LOW, MEDIUM, PRIORITY_WORDS
 from console.evaluate import ConeEvaluation, EvalError, read_truth, score_cones
 from console.export import SessionError, SessionReader
 from console.hub import STALE_S
@@ -73,7 +74,7 @@ class SessionData:
     rate: dict[str, tuple[np.ndarray, np.ndarray]]  # camera -> (second, frames measured)
     health: dict[str, dict[str, np.ndarray]]  # camera -> t_s, fps, state
     events: list[dict]
-    alarms: list[dict]  # with t_s, end_s (or None), text
+    alarms: list[dict]  # alarm_spans
     span: tuple[float | None, float | None]
 
 
@@ -151,7 +152,17 @@ def read_session(store_path, session: int | str) -> SessionData:
             if "events" in r.tables
             else []
         )
-        alarms = _alarms(r) if "alarms" in r.tables else []
+        alarms = (
+            alarm_spans(
+                r.query(
+                    "select t_s, alarm, what, source, operator, text, priority from alarm_log "
+                    "where session_id = ? order by t_s, rowid",
+                    (r.id,),
+                )
+            )
+            if "alarm_log" in r.tables
+            else []
+        )
         return SessionData(
             session=r.session,
             site=r.site(),
@@ -167,24 +178,34 @@ def read_session(store_path, session: int | str) -> SessionData:
         )
 
 
-def _alarms(r: SessionReader) -> list[dict]:
-    """Alarm rows, whatever the alarms table's columns: a start time (t_s, raised_s or
-    started_s), an end if it has one (cleared_s, ended_s) and a text."""
-    cols = r.columns("alarms")
-    start = next((c for c in ("t_s", "raised_s", "started_s") if c in cols), None)
-    if start is None:
-        return []
-    end = next((c for c in ("cleared_s", "ended_s", "until_s") if c in cols), None)
-    label = [c for c in ("level", "severity", "kind", "id", "name", "text", "message") if c in cols]
-    out = []
-    for row in r.query(f"select * from alarms where session_id = ? order by {start}", (r.id,)):
-        if row[start] is None:
-            continue
-        text = " ".join(str(row[c]) for c in label if row[c] not in (None, ""))
-        out.append(
-            {"t_s": float(row[start]), "end_s": row[end] if end else None, "text": text or "alarm"}
-        )
-    return out
+def alarm_spans(transitions: list[dict]) -> list[dict]:
+    """Each time an alarm was raised (alarm_log: raised, acknowledged, cleared, normal,
+    shelved, unshelved): from when, until it cleared (None: still active at the end), its
+    priority and text, who acknowledged it and when."""
+    spans: list[dict] = []
+    current: dict[str, dict] = {}
+    for t in transitions:
+        alarm, what = t["alarm"], t["what"]
+        if what == "raised":
+            span = {
+                "t_s": float(t["t_s"]),
+                "end_s": None,
+                "alarm": alarm,
+                "priority": t["priority"],
+                "text": t["text"] or alarm,
+                "source": t["source"],
+                "acked_s": None,
+                "acked_by": None,
+            }
+            spans.append(span)
+            current[alarm] = span
+        elif alarm in current:
+            span = current[alarm]
+            if what == "acknowledged" and span["acked_s"] is None:
+                span["acked_s"], span["acked_by"] = float(t["t_s"]), t["operator"]
+            elif what in ("cleared", "normal") and span["end_s"] is None:
+                span["end_s"] = float(t["t_s"])
+    return spans
 
 
 # ---------------------------------------------------------------- ground truth
@@ -434,16 +455,27 @@ def plot_offsets(data: SessionData, axis: TimeAxis) -> bytes:
             )
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
-    _alarm_marks(axes[0][0], data, axis)
+        _alarm_marks(ax, data, axis)
     _legend(axes[0][0], len(names))
     axes[-1][0].set_xlabel(axis.label)
     fig.suptitle("Offset of every cone from its set-down position")
     return _png(fig)
 
 
+PRIORITY_COLOURS = {HIGH: "#d62728", MEDIUM: "#ff7f0e", LOW: "#bcbd22", INFO: "#1f77b4"}
+
+
+def _priority(a: dict) -> tuple[str, str]:
+    """(word, colour) of an alarm's priority."""
+    p = a["priority"]
+    return PRIORITY_WORDS.get(p, str(p)), PRIORITY_COLOURS.get(p, "#9467bd")
+
+
 def _alarm_marks(ax, data: SessionData, axis: TimeAxis) -> None:
+    """A line where each alarm above 'info' was raised."""
     for a in data.alarms:
-        ax.axvline(axis.x(a["t_s"]), color="#d62728", alpha=0.5, linewidth=0.8)
+        if a["priority"] != INFO:
+            ax.axvline(axis.x(a["t_s"]), color=_priority(a)[1], alpha=0.6, linewidth=0.8)
 
 
 def plot_clearance(data: SessionData, axis: TimeAxis) -> bytes:
@@ -583,19 +615,25 @@ def plot_health(data: SessionData, axis: TimeAxis) -> bytes:
 
 
 def plot_timeline(data: SessionData, axis: TimeAxis) -> bytes:
-    kinds = list(dict.fromkeys(e["kind"] for e in data.events))
-    rows = (["alarm"] if data.alarms else []) + kinds
+    """A row per alarm priority (a bar while each alarm was active, a tick when acknowledged)
+    and per kind of event."""
+    words = sorted({a["priority"] for a in data.alarms})
+    rows = [f"alarm: {PRIORITY_WORDS.get(p, p)}" for p in words]
+    rows += list(dict.fromkeys(e["kind"] for e in data.events))
     fig = Figure(figsize=(WIDTH_IN, 1.2 + 0.4 * max(1, len(rows))), dpi=DPI, layout="constrained")
     ax = fig.subplots()
+    end_of_data = data.span[1] if data.span[1] is not None else 0.0
     for a in data.alarms:
-        end = a["end_s"] if a["end_s"] is not None else a["t_s"]
-        x0, x1 = axis.x(a["t_s"]), axis.x(end)
-        if x1 > x0:
-            ax.broken_barh([(x0, x1 - x0)], (-0.3, 0.6), color="#d62728", alpha=0.5)
-        ax.plot([x0], [0], marker="v", color="#d62728", markersize=7)
+        word, colour = _priority(a)
+        y = rows.index(f"alarm: {word}")
+        x0 = axis.x(a["t_s"])
+        x1 = axis.x(a["end_s"] if a["end_s"] is not None else max(end_of_data, a["t_s"]))
+        ax.broken_barh([(x0, max(x1 - x0, 1e-9))], (y - 0.3, 0.6), color=colour, alpha=0.5)
+        ax.plot([x0], [y], marker="v", color=colour, markersize=7)
+        if a["acked_s"] is not None:
+            ax.plot([axis.x(a["acked_s"])], [y], marker="|", color="k", markersize=12)
     for e in data.events:
-        y = rows.index(e["kind"])
-        ax.plot([axis.x(e["t_s"])], [y], marker="|", color="C0", markersize=12)
+        ax.plot([axis.x(e["t_s"])], [rows.index(e["kind"])], marker="|", color="C0", markersize=12)
     ax.set_yticks(range(len(rows)), rows)
     ax.set_ylim(-0.7, max(1, len(rows)) - 0.3)
     ax.invert_yaxis()
@@ -605,7 +643,7 @@ def plot_timeline(data: SessionData, axis: TimeAxis) -> bytes:
         ax.set_xlim(lo - pad, hi + pad)
     ax.set_xlabel(axis.label)
     ax.grid(True, axis="x", alpha=0.3)
-    what = "Alarms (red) and events" if data.alarms else "Events (no alarms recorded)"
+    what = "Alarms (bars while active) and events" if data.alarms else "Events (no alarms)"
     fig.suptitle(f"{what} on the time axis")
     return _png(fig)
 
@@ -884,19 +922,35 @@ MAX_EVENT_ROWS = 500
 
 
 def _events_html(data: SessionData) -> str:
-    rows = [[_utc(a["t_s"]), "alarm", "", a["text"]] for a in data.alarms]
-    rows += [[_utc(e["t_s"]), e["kind"], e["source"] or "", e["text"] or ""] for e in data.events]
-    rows.sort(key=lambda r: r[0])
-    more = len(rows) - MAX_EVENT_ROWS
-    parts = ["<h2 id='events'>Alarms and events</h2>"]
-    if not data.alarms:
-        why = data.skipped.get("alarms")
-        parts.append(
-            f"<p class='note'>No alarms{' (' + html.escape(why) + ')' if why else ''}.</p>"
-        )
-    parts.append(_table(["time", "kind", "source", "text"], rows[:MAX_EVENT_ROWS]))
-    if more > 0:
-        parts.append(f"<p class='note'>... and {more} more (topside export has them all).</p>")
+    parts = ["<h2 id='alarms'>Alarms</h2>"]
+    if data.alarms:
+        rows = [
+            [
+                _utc(a["t_s"]),
+                _priority(a)[0],
+                a["alarm"],
+                a["text"],
+                _utc(a["end_s"]) if a["end_s"] is not None else "still active",
+                f"{a['acked_by'] or ''} {_utc(a['acked_s'])}".strip() if a["acked_s"] else "",
+            ]
+            for a in data.alarms
+        ]
+        more = len(rows) - MAX_EVENT_ROWS
+        head = ["raised", "priority", "alarm", "text", "cleared", "acknowledged"]
+        parts.append(_table(head, rows[:MAX_EVENT_ROWS]))
+        if more > 0:
+            parts.append(f"<p class='note'>... and {more} more (the export has them all).</p>")
+    else:
+        why = data.skipped.get("alarm_log")
+        parts.append(f"<p class='note'>No alarms{f' (alarm_log {why})' if why else ''}.</p>")
+    rows = [[_utc(e["t_s"]), e["kind"], e["source"] or "", e["text"] or ""] for e in data.events]
+    parts += [
+        "<h2 id='events'>Events</h2>",
+        _table(["time", "kind", "source", "text"], rows[:MAX_EVENT_ROWS]),
+    ]
+    if len(rows) > MAX_EVENT_ROWS:
+        more = len(rows) - MAX_EVENT_ROWS
+        parts.append(f"<p class='note'>... and {more} more (the export has them all).</p>")
     return "\n".join(parts)
 
 
@@ -928,7 +982,7 @@ def build_report(
             "offsets",
             "Offsets per cone",
             "dx, dy, dz of every cone from its set-down position over time; dashed: derived cones "
-            "(no camera on them); red lines: alarms.",
+            "(no camera on them); vertical lines: alarms raised, coloured by priority.",
             lambda: plot_offsets(data, axis),
         ),
         (
@@ -961,7 +1015,8 @@ def build_report(
         (
             "timeline",
             "Alarms and events on the time axis",
-            "Each alarm (red) and event (by kind) at its time; the list is at the end.",
+            "Each alarm as a bar from raised to cleared, by priority (a black tick when "
+            "acknowledged), and each event by kind; the lists are at the end.",
             lambda: plot_timeline(data, axis),
         ),
     ]

@@ -11,7 +11,6 @@ import sqlite3
 import stat
 import threading
 import time
-from contextlib import closing
 from pathlib import Path
 
 import cv2
@@ -23,10 +22,11 @@ import zmq
 from console.export import SESSION_TABLES, SessionError, export_session
 from db.record import Recorder
 from tests.cli import topside
+from tests.stores import copy_store
 from tests.test_hub import SITE, free_port, meas, start, stop, subscriber
 from worker import protocol
 
-RECORDED = ("cone_offsets", "pair_measurements", "health_samples", "events")
+RECORDED = ("cone_offsets", "pair_measurements", "health_samples", "alarm_log", "events")
 
 
 def stored_rows(store: Path, table: str) -> list[tuple]:
@@ -35,13 +35,6 @@ def stored_rows(store: Path, table: str) -> list[tuple]:
     rows = db.execute(f"select * from {table} where session_id = 1 order by t_s, rowid").fetchall()
     db.close()
     return cols, rows
-
-
-def copy_store(source: Path, target: Path) -> Path:
-    """A store copied whole, its WAL too (SQLite's backup)."""
-    with closing(sqlite3.connect(source)) as src, closing(sqlite3.connect(target)) as dst:
-        src.backup(dst)
-    return target
 
 
 def mode(path: Path) -> int:
@@ -71,10 +64,7 @@ def test_sessions_lists_the_recorded_session_with_its_rows(sim_session):
 def test_the_csv_export_holds_every_row_exactly_and_its_manifest_verifies(sim_session, csv_export):
     manifest = json.loads((csv_export / "manifest.json").read_text())
     assert list(manifest["tables"]) == list(RECORDED)
-    assert manifest["skipped_tables"] == {
-        "alarms": "not in this store",
-        "snapshots": "not in this store",
-    }
+    assert manifest["skipped_tables"] == {"snapshots": "not in this store"}
     for table in RECORDED:
         cols, rows = stored_rows(sim_session, table)
         with (csv_export / f"{table}.csv").open(newline="") as fh:
@@ -107,16 +97,20 @@ def test_the_csv_export_holds_every_row_exactly_and_its_manifest_verifies(sim_se
     assert manifest["time_span"]["last_t_s"] == last
 
     names = {p.relative_to(csv_export).as_posix() for p in csv_export.rglob("*")}
-    assert names == {*manifest["files"], "manifest.json", "SHA256SUMS"}
-    for name, f in manifest["files"].items():
-        data = (csv_export / name).read_bytes()
+    assert names == {*(f["path"] for f in manifest["files"]), "manifest.json", "SHA256SUMS"}
+    for f in manifest["files"]:
+        data = (csv_export / f["path"]).read_bytes()
         assert hashlib.sha256(data).hexdigest() == f["sha256"] and len(data) == f["bytes"]
+        if "table" in f:
+            assert f["rows"] == manifest["tables"][f["table"]]["rows"]
+    rows = sum(int(f.get("rows", 0)) for f in manifest["files"])  # as the console counts them
+    assert rows == sum(sqlite_utils.Database(sim_session)[t].count for t in RECORDED)
     assert mode(csv_export) == 0o700
     assert {mode(p) for p in csv_export.iterdir()} == {0o600}
     assert {mode(p) for p in sim_session.parent.glob("topside.sqlite*")} == {0o600}
 
     r = topside("verify", csv_export)
-    assert r.returncode == 0 and "OK: 5 files and the manifest" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0 and "OK: 6 files and the manifest" in r.stdout, r.stdout + r.stderr
 
 
 def test_a_jsonl_export_keeps_nulls_and_numbers_and_reports_its_progress(sim_session, tmp_path):
@@ -181,8 +175,8 @@ def test_export_refuses_a_used_folder_an_unknown_session_and_a_missing_store(
 def test_tables_of_later_migrations_are_exported_and_their_images_become_files(
     sim_session, tmp_path
 ):
-    """The snapshots (JPEG per camera) and alarms tables come with later migrations, and more
-    may: a store that has them gets them exported, whatever their columns."""
+    """The snapshots table (a JPEG per camera) comes with a later migration, and more may: a
+    store that has them gets them exported, whatever their columns."""
     store = copy_store(sim_session, tmp_path / "later.sqlite")
     db = sqlite_utils.Database(store)
     image = np.zeros((60, 80, 3), np.uint8)
@@ -192,7 +186,10 @@ def test_tables_of_later_migrations_are_exported_and_their_images_become_files(
     db["snapshots"].insert_all(
         {"session_id": 1, "t_s": t0 + k, "camera": "stern-a", "jpeg": jpeg} for k in range(3)
     )
-    db["alarms"].insert({"session_id": 1, "t_s": t0 + 1.5, "kind": "lost", "text": "cone A"})
+    db["alarm_log"].insert(
+        {"session_id": 1, "t_s": t0 + 1.5, "alarm": "cone-lost.A", "what": "raised",
+         "source": "A", "operator": None, "text": "cone A lost", "priority": 1}
+    )  # fmt: skip
     db["tide_samples"].insert({"session_id": 1, "t_s": t0, "level_m": 1.25})  # nobody knows it
     manifest = export_session(store, 1, tmp_path / "out")
     assert list(manifest["tables"]) == [*SESSION_TABLES, "tide_samples"]

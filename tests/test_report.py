@@ -16,13 +16,15 @@ import cv2
 import numpy as np
 import pytest
 
+from console.alarms import HIGH, MEDIUM, Transition
 from console.cones import ConeState
 from console.evaluate import read_truth
-from console.report import state_segments, thin, with_gaps
+from console.report import alarm_spans, state_segments, thin, with_gaps
 from db.record import Recorder, open_session, site_id_for
 from db.site import parse_site, site_to_toml
 from db.store import open_store
 from tests.cli import topside
+from tests.stores import copy_store
 from worker.sim.bundle import bundle_site, write_truth
 from worker.sim.scenarios import SCENARIOS
 
@@ -62,7 +64,7 @@ def test_the_report_of_a_recorded_session_has_every_plot_embedded(sim_report):
         assert f"id='{name}'" in page
     assert stat.S_IMODE(out.stat().st_mode) == 0o600
     assert "Session 1: demo c2-p5" in page and "stern-a (sim://c2-p5?" in page
-    assert "No alarms (not in this store)" in page and "hub started a new session" in page
+    assert "hub started a new session" in page
 
 
 def test_a_recorded_simulated_session_is_scored_against_its_scene_clock(sim_report):
@@ -201,6 +203,49 @@ def test_without_truth_the_report_says_why_and_a_foreign_truth_is_refused(known_
     r = topside("report", "1", "--db", store, "--out", tmp_path / "f.html", "--truth", foreign)
     assert r.returncode == 2 and "no row of session 1 matches the truth" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "f.html").exists()
+
+
+def test_alarms_recorded_by_the_hub_are_in_the_report(known_errors, tmp_path):
+    """alarm_log as the hub's Recorder writes it (console.alarms transitions): raised,
+    acknowledged, cleared, raised again; one still active at the end."""
+    store = copy_store(known_errors / "store.sqlite", tmp_path / "store.sqlite")
+    db = open_store(store)
+    rec = Recorder(db, 1)
+    t0 = 1.7e9
+    for dt, alarm, what, operator, prio in [
+        (2.0, "camera-lost.drone-a", "raised", None, HIGH),
+        (3.0, "camera-lost.drone-a", "acknowledged", "ops@vessel", HIGH),
+        (5.0, "camera-lost.drone-a", "cleared", None, HIGH),
+        (5.0, "camera-lost.drone-a", "normal", None, HIGH),
+        (20.0, "camera-lost.drone-a", "raised", None, HIGH),
+        (22.0, "camera-lost.drone-a", "cleared", None, HIGH),
+        (30.0, "cone-degraded.D", "raised", None, MEDIUM),
+    ]:
+        rec.alarm(Transition(t0 + dt, alarm, what, "x", operator, f"{alarm} text", prio))
+    assert rec.flush().error is None
+    db.conn.close()
+    out = tmp_path / "r.html"
+    r = topside("report", "1", "--db", store, "--out", out)
+    assert r.returncode == 0, r.stderr
+    page = out.read_text()
+    assert page.count("<td>camera-lost.drone-a</td>") == 2
+    assert "<td>ops@vessel 2023-11-14 22:13:23 UTC</td>" in page
+    assert "<td>cone-degraded.D</td><td>cone-degraded.D text</td><td>still active</td>" in page
+
+
+def test_alarm_spans_from_transitions():
+    t = [
+        {"t_s": 1, "alarm": "a", "what": "raised", "priority": 1, "text": "A", "source": "s",
+         "operator": None},
+        {"t_s": 2, "alarm": "a", "what": "cleared", "priority": 1, "text": "A", "source": "s",
+         "operator": None},
+        {"t_s": 3, "alarm": "a", "what": "raised", "priority": 1, "text": "A", "source": "s",
+         "operator": None},
+        {"t_s": 4, "alarm": "a", "what": "acknowledged", "priority": 1, "text": "A",
+         "source": "s", "operator": "me"},
+    ]  # fmt: skip
+    spans = alarm_spans(t)
+    assert [(s["t_s"], s["end_s"], s["acked_by"]) for s in spans] == [(1, 2, None), (3, None, "me")]
 
 
 def test_thin_draws_like_the_whole_series():
