@@ -17,6 +17,7 @@ import pytest
 import sqlite_utils
 
 from console.app import TopsideConsole
+from console.export import verify_export
 from console.view import (
     ConeGeometry,
     ConeView,
@@ -89,7 +90,7 @@ def test_console_on_a_live_hub_then_the_hub_dies_and_returns(bundle, tmp_path, s
     workers = {c: spawn("worker", "--camera", c, "--site", str(site_path), "--loop") for c in cams}
 
     async def session() -> None:
-        app = TopsideConsole(publish)
+        app = TopsideConsole(publish, export_dir=tmp_path / "exports")
         async with app.run_test(size=(80, 24)) as pilot:
             await until(
                 pilot,
@@ -111,6 +112,13 @@ def test_console_on_a_live_hub_then_the_hub_dies_and_returns(bundle, tmp_path, s
             assert "● REC" in app.status_text and "session 1" in app.status_text
             _side, fore = words(shown.dx_m, shown.dy_m)
             assert fore in panel(app, "A").text  # the crew's words, e.g. "0.05 m astern"
+
+            # Export with one key, while the hub records; the export verifies.
+            await pilot.press("e")
+            await until(pilot, lambda: app.message.startswith("exported"), 30, "the export")
+            (folder,) = (tmp_path / "exports").iterdir()
+            assert verify_export(folder)["ok"]
+            assert f"to {folder}" in app.message and int(app.message.split()[1]) > 0
 
             # The readiness check over the same hub: the bundle's calibrations carry no date.
             r = subprocess.run(
