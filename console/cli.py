@@ -503,6 +503,26 @@ def cmd_drone(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_keys(args: argparse.Namespace) -> int:
+    from worker.security import KeysError, make_keys
+
+    try:
+        made = make_keys(args.out, args.camera)
+    except KeysError as exc:
+        raise UserError(str(exc)) from None
+    lines = [f"wrote {len(made)} key files into {args.out}"]
+    lines.append(
+        f"  hub host: {args.out}/hub.key, hub.key_secret and authorized/ (topside hub --keys)"
+    )
+    for cam in args.camera:
+        lines.append(
+            f"  {cam}'s host: copy {args.out}/hub.key and workers/{cam}.key_secret "
+            "(topside worker --keys)"
+        )
+    _emit(args, {"files": [str(p) for p in made]}, "\n".join(lines))
+    return 0
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     from console.plan import PlanError, format_plan, relief_plan
 
@@ -942,6 +962,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="the hub's publish endpoint; its control socket is the next port",
     )
     drone.add_argument("--control", metavar="ENDPOINT", help="the hub's control socket itself")
+
+    keys = add(
+        "keys",
+        cmd_keys,
+        "make CURVE keys: the hub's and one pair per worker camera",
+        "Makes the hub's key pair (kept if it exists) and a pair for each --camera, and lists "
+        "each worker's public key in OUT/authorized/, the keys the hub lets in (topside hub "
+        "--keys OUT). A worker's host needs hub.key and its own .key_secret only. Secrets are "
+        "written 0600; a key is never overwritten.",
+    )
+    keys.add_argument("--out", type=Path, required=True, help="the key folder")
+    keys.add_argument(
+        "--camera", action="append", default=[], metavar="ID", help="a worker camera (repeatable)"
+    )
 
     plan = add(
         "plan",

@@ -1,0 +1,111 @@
+"""CURVE keys: workers on other hosts authenticate to the hub, and nobody else gets in.
+
+`topside keys --out DIR --camera ID ...` makes a key folder:
+
+    DIR/hub.key, DIR/hub.key_secret            the hub's pair (the secret stays on the hub)
+    DIR/authorized/ID.key                      each worker's public key: the hub accepts these
+    DIR/workers/ID.key, DIR/workers/ID.key_secret
+                                               each worker's pair: copy ID.key_secret and
+                                               hub.key to the worker's host, nothing else
+
+The hub is the CURVE server on its subscriber socket (it connects to the workers or binds for
+them; the roles do not depend on who binds), with a ZAP authenticator that lets in only the
+public keys in DIR/authorized/. A worker is a CURVE client: it knows the hub's public key and
+proves its own. A worker whose key is not listed is refused at the handshake: the hub never
+sees one of its messages. Everything on the wire is encrypted.
+
+Secrets are written 0600 in 0700 folders.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import zmq
+import zmq.auth
+from zmq.auth.thread import ThreadAuthenticator
+
+HUB = "hub"
+
+
+class KeysError(ValueError):
+    pass
+
+
+def make_keys(out: Path, cameras: list[str]) -> list[Path]:
+    """Creates the hub's pair and one per camera; refuses to overwrite a secret."""
+    out = Path(out)
+    for sub in (out, out / "authorized", out / "workers"):
+        sub.mkdir(parents=True, exist_ok=True)
+        os.chmod(sub, 0o700)
+    made = []
+    names = [(out, HUB)] + [(out / "workers", c) for c in cameras]
+    for folder, name in names:
+        if (folder / f"{name}.key_secret").exists():
+            if name == HUB:
+                continue  # the hub keeps its pair; new workers are added beside it
+            raise KeysError(f"{folder / name}.key_secret exists: a key is never overwritten")
+    for folder, name in names:
+        if (folder / f"{name}.key_secret").exists():
+            continue
+        public, secret = zmq.auth.create_certificates(folder, name)
+        os.chmod(secret, 0o600)
+        made += [Path(public), Path(secret)]
+        if folder != out:
+            target = out / "authorized" / f"{name}.key"
+            target.write_bytes(Path(public).read_bytes())
+            made.append(target)
+    return made
+
+
+def _load(path: Path, secret: bool) -> tuple[bytes, bytes | None]:
+    if not path.is_file():
+        what = "secret key" if secret else "public key"
+        raise KeysError(f"{path}: no {what} there (make them with `topside keys`)")
+    try:
+        public, secret_key = zmq.auth.load_certificate(path)
+    except Exception as exc:  # a garbled key file
+        raise KeysError(f"{path}: not a CURVE key file ({type(exc).__name__})") from None
+    if secret and secret_key is None:
+        raise KeysError(f"{path}: holds no secret key")
+    return public, secret_key
+
+
+def secure_worker(sock: zmq.Socket, keys: Path, camera: str) -> None:
+    """A worker's publisher as a CURVE client of the hub."""
+    keys = Path(keys)
+    secret_file = keys / f"{camera}.key_secret"
+    if not secret_file.exists():
+        secret_file = keys / "workers" / f"{camera}.key_secret"
+    public, secret = _load(secret_file, True)
+    server, _ = _load(keys / f"{HUB}.key", False)
+    sock.curve_secretkey = secret
+    sock.curve_publickey = public
+    sock.curve_serverkey = server
+
+
+class HubAuth:
+    """The hub's side: its subscriber a CURVE server, the listed worker keys let in."""
+
+    def __init__(self, ctx: zmq.Context, keys: Path):
+        self.keys = Path(keys)
+        self.authorized = self.keys / "authorized"
+        if not self.authorized.is_dir():
+            raise KeysError(f"{self.authorized}: no folder of worker keys (`topside keys`)")
+        _, self.secret = _load(self.keys / f"{HUB}.key_secret", True)
+        self.public, _ = _load(self.keys / f"{HUB}.key", False)
+        self.auth = ThreadAuthenticator(ctx)
+        self.auth.start()
+        self.auth.configure_curve(domain="*", location=str(self.authorized))
+
+    def secure(self, sock: zmq.Socket) -> None:
+        sock.curve_secretkey = self.secret
+        sock.curve_publickey = self.public
+        sock.curve_server = True
+
+    def listed(self) -> list[str]:
+        return sorted(p.stem for p in self.authorized.glob("*.key"))
+
+    def stop(self) -> None:
+        self.auth.stop()
