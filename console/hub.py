@@ -3,7 +3,7 @@ republishes the state for any number of consoles.
 
     workers --PUB/SUB--> hub --XPUB--> consoles
                           |
-                          +--> SQLite (sessions, raw pairs, cones, health, events)
+                          +--> SQLite (sessions, raw pairs, cones, health, events, snapshots)
 
 Recording never depends on a console: the hub runs headless (systemd/topside-hub.service) and a
 console that joins late gets the last message of every topic at once (a last-value cache on the
@@ -192,11 +192,11 @@ class Hub:
             self._decode_error(f"{msg.kind}.{msg.name}: camera not in the site", received_s)
             return
         body = msg.body
-        if msg.kind in ("meas", "health") and body["camera"] != msg.name:
+        if body["camera"] != msg.name:
             text = f"{msg.kind}.{msg.name}: field camera is {body['camera'][:40]!r}"
             self._decode_error(text, received_s)
             return
-        if msg.kind == "meas" and body["t_s"] > received_s + FUTURE_S:
+        if msg.kind in ("meas", "snap") and body["t_s"] > received_s + FUTURE_S:
             ahead = body["t_s"] - received_s
             self._decode_error(
                 f"{msg.kind}.{msg.name}: capture time {ahead:.3g} s ahead", received_s
@@ -248,6 +248,7 @@ class Hub:
             self.recorder.health(body, received_s)
             self._publish("health", msg.name, {**body, "hub_age_s": 0.0, "lost": False})
         else:
+            self.recorder.snapshot(body, received_s)
             self.cache[frames[0]] = frames
             self.pub.send_multipart(frames)
 
@@ -272,6 +273,8 @@ class Hub:
         """Tracks the epochs whose cameras have had time to arrive, watches the heartbeats,
         flushes the recorder when due."""
         states = self._track(now)
+        if any(view.lost for view in self.cameras.values()):
+            self.recorder.hold_snapshots(now)  # what the other cameras see meanwhile
         for name, view in self.cameras.items():
             if view.last_heartbeat_s is None or view.lost:
                 continue

@@ -3,15 +3,19 @@
 The hub hands every row to a `Recorder`; it writes them in one transaction per batch (a quarter
 of a second, or 2000 rows). When a write fails (disk full, the store locked by a long reader)
 the batch stays in memory and is tried again at the next flush; the error is returned for the
-alarm, and only beyond MAX_PENDING rows, the oldest raw rows are dropped, counted and said.
+alarm, and only beyond MAX_PENDING rows (MAX_PENDING_SNAPSHOTS snapshots), the oldest raw rows
+are dropped, counted and said. Of the cameras' snapshots, a session keeps what
+SnapshotRetention says.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import socket
 import sqlite3
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import sqlite_utils
@@ -23,6 +27,9 @@ from worker import software_version
 FLUSH_S = 0.25
 FLUSH_ROWS = 2000
 MAX_PENDING = 2_000_000  # rows held in memory while the store cannot be written
+MAX_PENDING_SNAPSHOTS = 600  # snapshots so held (tens of kB each)
+SNAPSHOT_EVERY_S = 10.0  # a session keeps one snapshot per camera this often...
+SNAPSHOT_AROUND_S = 30.0  # ...and every one from this long before an event to this long after
 
 
 def site_id_for(db: sqlite_utils.Database, site: Site) -> int:
@@ -70,12 +77,49 @@ HEALTH_COLUMNS = (
     "frames", "dropped", "last_error", "body", "received_s",
 )  # fmt: skip
 EVENT_COLUMNS = ("session_id", "t_s", "kind", "source", "text", "data")
+SNAPSHOT_COLUMNS = ("session_id", "t_s", "camera", "frame", "width_px", "height_px", "jpeg")
 TABLES = {
     "pair_measurements": PAIR_COLUMNS,
     "cone_offsets": CONE_COLUMNS,
     "health_samples": HEALTH_COLUMNS,
     "events": EVENT_COLUMNS,
+    "snapshots": SNAPSHOT_COLUMNS,
 }
+
+
+@dataclass
+class SnapshotRetention:
+    """Which of the cameras' 1 Hz snapshots a session keeps: one per camera every every_s, and
+    every one from around_s before an event (a camera lost or back, a worker restarted, late or
+    bad messages, the hub starting or stopping) to around_s after it, and while a camera is
+    lost (hold() each tick). The snapshots of the last around_s not kept wait here, so that
+    the moments before an event are kept too. Times are the hub's clock, whatever the
+    workers' clocks say."""
+
+    every_s: float = SNAPSHOT_EVERY_S
+    around_s: float = SNAPSHOT_AROUND_S
+    keep_until_s: float = -math.inf
+    last_kept_s: dict[str, float] = field(default_factory=dict)  # camera -> hub time
+    recent: deque[tuple[float, tuple]] = field(default_factory=deque)  # (hub time, row)
+
+    def offer(self, camera: str, now_s: float, row: tuple) -> list[tuple]:
+        """A snapshot came at now_s: the rows to keep now (it, or none)."""
+        while self.recent and self.recent[0][0] < now_s - self.around_s:
+            self.recent.popleft()
+        last_s = self.last_kept_s.get(camera)
+        if now_s <= self.keep_until_s or last_s is None or now_s - last_s >= self.every_s:
+            self.last_kept_s[camera] = now_s
+            return [row]
+        self.recent.append((now_s, row))
+        return []
+
+    def hold(self, now_s: float) -> list[tuple]:
+        """Something happened at now_s: every snapshot is kept until around_s from now; the
+        rows to keep of those that came in the around_s before."""
+        self.keep_until_s = max(self.keep_until_s, now_s + self.around_s)
+        rows = [row for t, row in self.recent if t >= now_s - self.around_s]
+        self.recent.clear()
+        return rows
 
 
 @dataclass
@@ -96,6 +140,7 @@ class Recorder:
     last_flush_s: float = field(default_factory=time.monotonic)
     written: int = 0
     dropped: int = 0
+    retention: SnapshotRetention = field(default_factory=SnapshotRetention)
 
     def _add(self, table: str, row: tuple) -> None:
         self.pending[table].append(row)
@@ -130,8 +175,22 @@ class Recorder:
         )  # fmt: skip
 
     def event(self, t_s: float, kind: str, source: str, text: str, data=None) -> None:
+        """An event at t_s (the hub's clock); the snapshots around it are kept."""
         payload = None if data is None else json.dumps(data, default=str)
         self._add("events", (self.session_id, t_s, kind, source, text, payload))
+        self.hold_snapshots(t_s)
+
+    def snapshot(self, body: dict, received_s: float) -> None:
+        """A decoded snap message (worker.protocol), kept if the retention says so."""
+        row = (self.session_id, float(body["t_s"]), body["camera"], int(body["frame"]),
+               int(body["width_px"]), int(body["height_px"]), bytes(body["jpeg"]))  # fmt: skip
+        for r in self.retention.offer(body["camera"], received_s, row):
+            self._add("snapshots", r)
+
+    def hold_snapshots(self, now_s: float) -> None:
+        """Keep every snapshot for a while (something is happening), and those just before."""
+        for r in self.retention.hold(now_s):
+            self._add("snapshots", r)
 
     @property
     def pending_rows(self) -> int:
@@ -168,13 +227,17 @@ class Recorder:
         return FlushResult(written=n)
 
     def _shed(self) -> int:
-        """Beyond MAX_PENDING rows, the oldest raw pair rows go first (cones stay)."""
+        """Beyond MAX_PENDING_SNAPSHOTS snapshots, the oldest go; beyond MAX_PENDING rows, the
+        oldest raw pair rows go first (cones stay)."""
+        snaps = self.pending["snapshots"]
+        k = max(0, len(snaps) - MAX_PENDING_SNAPSHOTS)
+        del snaps[:k]
         over = self.pending_rows - MAX_PENDING
-        if over <= 0:
-            return 0
-        rows = self.pending["pair_measurements"]
-        k = min(over, len(rows))
-        del rows[:k]
+        if over > 0:
+            rows = self.pending["pair_measurements"]
+            n = min(over, len(rows))
+            del rows[:n]
+            k += n
         self.dropped += k
         return k
 

@@ -201,6 +201,25 @@ def m004_levers(db: sqlite_utils.Database) -> None:
     db["marker_pairs"].add_column("lever_y_m", float, not_null_default=0.0)
 
 
+@migrations()
+def m005_snapshots(db: sqlite_utils.Database) -> None:
+    """The cameras' annotated snapshots (worker/snapshot.py), as the hub keeps them
+    (db/record.py SnapshotRetention): t_s the capture time, jpeg the image."""
+    db["snapshots"].create(
+        {
+            "session_id": int,
+            "t_s": float,
+            "camera": str,
+            "frame": int,
+            "width_px": int,
+            "height_px": int,
+            "jpeg": bytes,
+        },
+        foreign_keys=[("session_id", "sessions", "id")],
+    )
+    db["snapshots"].create_index(["session_id", "camera", "t_s"])
+
+
 def db_path(explicit: str | os.PathLike | None = None) -> Path:
     """The store named by --db, else $TOPSIDE_DB, else ./topside.sqlite."""
     return Path(explicit or os.environ.get(DB_ENV) or DEFAULT_DB)

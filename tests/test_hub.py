@@ -223,13 +223,16 @@ def test_a_late_console_gets_the_current_state_at_once_and_the_session_resumes(s
 
 
 def cone_states(console: zmq.Socket, n: int) -> list[dict]:
-    """The next n cone states at a console; fails if they do not come."""
+    """The next n cone states at a console (other messages passed over); fails if they do not
+    come."""
     out = []
     while len(out) < n:
         try:
-            out.append(protocol.decode(console.recv_multipart()).body)
+            msg = protocol.decode(console.recv_multipart())
         except zmq.Again:
             pytest.fail(f"{len(out)} of {n} cone states came: {[b['t_s'] for b in out]}")
+        if msg.kind == "cone":
+            out.append(msg.body)
     return out
 
 
@@ -241,14 +244,18 @@ def test_an_epoch_closes_once_every_live_camera_is_past_it_and_waits_for_one_beh
     site, store, pubs, publish = setup
     hub = start(site, store, publish, "--latency-ms", "60000")
     console = subscriber(publish, b"cone.")
-    time.sleep(0.5)  # the subscription reached the hub
+    console.setsockopt(zmq.SUBSCRIBE, b"health.")
+    for cam in pubs:  # as a worker does, a heartbeat before the first frame
+        pubs[cam].send_multipart(beat(cam, 0, time.time()))
+    heard = {protocol.decode(console.recv_multipart()).name for _ in pubs}
+    assert heard == set(pubs)  # the hub knows both are live; the console is subscribed
     t0 = time.time()
     t = [t0 + k / 30 for k in range(200)]
     sent = 0
 
     def send(cam: str, k: int) -> None:
         nonlocal sent
-        pubs[cam].send_multipart(beat(cam, k, time.time()))
+        pubs[cam].send_multipart(beat(cam, k + 1, time.time()))
         lag = 0.005 if cam == "cam2" else 0.0
         pubs[cam].send_multipart(meas(cam, k, t[k] + lag, (0.1, -0.2, 1.5)))
         sent += 1

@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from worker import protocol
 from worker.protocol import ProtocolError
+from worker.snapshot import encode_jpeg
 
 
 def meas_body(**over) -> dict:
@@ -126,3 +127,37 @@ def test_values_the_hub_cannot_fuse_or_store_are_refused(body, words):
     store flush raise OverflowError (not sqlite3.Error) and so stopped the hub."""
     with pytest.raises(ProtocolError, match=words):
         protocol.decode(protocol.encode("meas", "cam1", body))
+
+
+def snap_body(**over) -> dict:
+    jpeg = encode_jpeg(np.full((36, 64, 3), 90, np.uint8))
+    body = {"camera": "cam1", "seq": 0, "t_s": 1.7e9, "frame": 12, "width_px": 64,
+            "height_px": 36, "jpeg": jpeg}  # fmt: skip
+    body.update(over)
+    return body
+
+
+def test_a_snapshot_round_trips_with_its_jpeg_as_bytes():
+    msg = protocol.decode(protocol.encode("snap", "cam1", snap_body()))
+    assert (msg.kind, msg.name) == ("snap", "cam1")
+    assert isinstance(msg.body["jpeg"], bytes) and msg.body["jpeg"] == snap_body()["jpeg"]
+
+
+@pytest.mark.parametrize(
+    "body, words",
+    [
+        (snap_body(jpeg="not bytes"), "field jpeg is a str"),
+        (
+            snap_body(jpeg=b"\x89PNG\r\n\x1a\n"),
+            r"field jpeg is not a JPEG \(no start-of-image marker FF D8\)",
+        ),
+        (snap_body(jpeg=b"\xff\xd8" + bytes(protocol.MAX_SNAP_BYTES)), "field jpeg of .* bytes"),
+        (snap_body(width_px=0), "field width_px is 0"),
+        (snap_body(height_px=100_000), "field height_px is 100000"),
+        (snap_body(frame=1.5), "field frame is a float"),
+        ({k: v for k, v in snap_body().items() if k != "t_s"}, "field t_s missing"),
+    ],
+)
+def test_bad_snapshots_are_named(body, words):
+    with pytest.raises(ProtocolError, match=rf"snap\.cam1: {words}"):
+        protocol.decode(protocol.encode("snap", "cam1", body))

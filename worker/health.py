@@ -56,6 +56,8 @@ class Health:
     last_error: str | None = None
     frame_size: tuple[int, int] | None = None
     last_frame_s: float | None = None  # capture time of the last frame measured
+    snapshots: int = 0  # snap messages made
+    snap_ms: float | None = None  # the last one's cost: scale, annotate, JPEG
     _frame_times: deque[float] = field(default_factory=deque)
     _proc: deque[tuple[float, float]] = field(default_factory=deque)  # (time, ms)
     _seen: deque[tuple[float, dict[int, float]]] = field(default_factory=deque)  # id -> px
@@ -89,6 +91,10 @@ class Health:
         if frame_size is not None:
             self.frame_size = frame_size
         self._prune(now_s)
+
+    def record_snapshot(self, ms: float) -> None:
+        self.snapshots += 1
+        self.snap_ms = float(ms)
 
     def record_error(self, error: str) -> None:
         self.last_error = one_line(error)
@@ -131,6 +137,8 @@ class Health:
             "dropped": self.dropped,
             "bad_frames": self.bad_frames,
             "reconnects": self.reconnects,
+            "snapshots": self.snapshots,
+            "snap_ms": self.snap_ms,
             "markers_seen": sorted(seen),
             "markers_expected": sorted(self.markers_expected),
             # msgpack map keys must be strings for the decoder (strict_map_key)

@@ -21,6 +21,9 @@ MAX_TOPIC_BYTES = 128
 MAX_ITEMS = 256  # pairs, ids, ... in one message
 MAX_INT = 2**63 - 1  # what SQLite's INTEGER holds; msgpack carries up to 2**64 - 1
 MAX_OFFSET_M = 1000.0  # an offset from set-down beyond this is garbage, not a measurement
+MAX_SNAP_BYTES = 1024 * 1024  # a snapshot's JPEG (the worker's are 640 px wide, tens of kB)
+MAX_SNAP_PX = 4096  # its width and height
+JPEG_SOI = b"\xff\xd8"  # every JPEG starts with the start-of-image marker
 
 KINDS = ("meas", "health", "snap", "cone", "alarm", "event", "session")
 SOURCE_STATES = ("opening", "live", "stalled", "reconnecting", "failed", "ended")
@@ -104,6 +107,8 @@ def decode(frames: list[bytes]) -> Message:
                 _vector(p, "offset_m", 3, f"{kind}.{name}: pairs[{i}]")
                 _vector(p, "cov_m2", 9, f"{kind}.{name}: pairs[{i}]")
                 _offset_and_covariance(p, f"{kind}.{name}: pairs[{i}]")
+        elif kind == "snap":
+            _snapshot(body, f"{kind}.{name}")
     return Message(kind, name, body)
 
 
@@ -119,7 +124,16 @@ PAIR_SCHEMA = {
     "topside_px": NUMBER,
 }
 HEALTH_SCHEMA = {"camera": str, "seq": int, "t_s": NUMBER, "state": str, "fps": NUMBER}
-SCHEMAS = {"meas": MEAS_SCHEMA, "health": HEALTH_SCHEMA}
+SNAP_SCHEMA = {
+    "camera": str,
+    "seq": int,
+    "t_s": NUMBER,
+    "frame": int,
+    "width_px": int,
+    "height_px": int,
+    "jpeg": bytes,
+}
+SCHEMAS = {"meas": MEAS_SCHEMA, "health": HEALTH_SCHEMA, "snap": SNAP_SCHEMA}
 
 
 def _check(body: dict, schema: dict, where: str) -> None:
@@ -141,6 +155,17 @@ def _vector(body: dict, key: str, n: int, where: str) -> None:
         raise ProtocolError(f"{where}: field {key} must be {n} numbers")
     if not all(math.isfinite(x) for x in v):
         raise ProtocolError(f"{where}: field {key} is not finite")
+
+
+def _snapshot(body: dict, where: str) -> None:
+    for key in ("width_px", "height_px"):
+        if not 1 <= body[key] <= MAX_SNAP_PX:
+            raise ProtocolError(f"{where}: field {key} is {body[key]} (1 to {MAX_SNAP_PX})")
+    jpeg = body["jpeg"]
+    if len(jpeg) > MAX_SNAP_BYTES:
+        raise ProtocolError(f"{where}: field jpeg of {len(jpeg)} bytes (at most {MAX_SNAP_BYTES})")
+    if not jpeg.startswith(JPEG_SOI):
+        raise ProtocolError(f"{where}: field jpeg is not a JPEG (no start-of-image marker FF D8)")
 
 
 def _offset_and_covariance(p: dict, where: str) -> None:

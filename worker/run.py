@@ -1,11 +1,13 @@
-"""The worker process: one camera's frames -> `meas.CAMERA` and `health.CAMERA` over ZeroMQ.
+"""The worker process: one camera's frames -> `meas.CAMERA`, `snap.CAMERA` and `health.CAMERA`
+over ZeroMQ.
 
 `topside worker --camera ID --site FILE`. A grabbing thread opens the camera's source and hands
 frames over one slot (a live source overwrites it, so latency does not build up; a file read
 fast waits for it, so every frame is measured); the main loop measures each frame with
-CameraMeasurer.measure, publishes it, and sends a heartbeat at least every second whatever the
-source does. Sources fail, workers don't: a lost source is reopened with back-off, a bad frame
-is counted and skipped, and only SIGTERM/SIGINT end the process (exit 0).
+CameraMeasurer.measure, publishes it, once a second publishes it annotated (worker/snapshot.py),
+and sends a heartbeat at least every second whatever the source does. Sources fail, workers
+don't: a lost source is reopened with back-off, a bad frame is counted and skipped, and only
+SIGTERM/SIGINT end the process (exit 0).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from worker.health import STALL_S, Health, marker_side_px, one_line, source_stat
 from worker.measure import CORNERS, METHODS, CameraMeasurer
 from worker.notify import Notifier, watchdog_interval_s
 from worker.protocol import encode, pair_body
+from worker.snapshot import SNAPSHOT_S, annotate, snapshot_body
 from worker.sources import (
     RATES,
     EndOfSource,
@@ -270,6 +273,9 @@ class Worker:
             version=software_version(),
         )
         self.meas_seq = 0
+        self.snap_seq = 0  # snapshots count apart from measurements (the hub counts per kind)
+        self.snap_due_s: float | None = None  # capture time from which the next is taken
+        self.site_pairs = {p.id: p for p in config.site.pairs}
         self.segment = 0
         self.notifier = Notifier()
         self.fast = False
@@ -459,6 +465,36 @@ class Worker:
         marker_px = {int(d.marker_id): marker_side_px(d.corners_px) for d in result.detections}
         reproj = [float(m.reproj_px) for m in result.pairs]
         self.health.record_frame(time.monotonic(), proc_ms, size, frame.t_s, marker_px, reproj)
+        if self.snap_due_s is None or frame.t_s >= self.snap_due_s:
+            self._snapshot(sock, frame, result)
+
+    def _snapshot(self, sock: zmq.Socket, frame: Frame, result) -> None:
+        """The frame, annotated, as `snap.CAMERA`: the first frame of every second of capture
+        time (after a gap, the next second starts at the frame that ended it)."""
+        due = self.snap_due_s
+        late = due is None or frame.t_s >= due + SNAPSHOT_S
+        self.snap_due_s = frame.t_s + SNAPSHOT_S if late else due + SNAPSHOT_S
+        t0 = time.perf_counter()
+        try:
+            image = annotate(
+                frame.image,
+                result.detections,
+                result.pairs,
+                self.site_pairs,
+                self.measurer.expected_ids,
+            )
+            body = snapshot_body(
+                self.config.camera.id, self.snap_seq, frame.t_s, frame.index, image
+            )
+            frames = encode("snap", self.config.camera.id, body)
+        except Exception as exc:  # a snapshot that fails must not stop the measurements
+            self.health.record_error(
+                f"frame {frame.index}: snapshot failed: {type(exc).__name__}: {exc}"
+            )
+            return
+        self._send(sock, frames)
+        self.snap_seq += 1
+        self.health.record_snapshot(1000.0 * (time.perf_counter() - t0))
 
 
 # ---------------------------------------------------------------- command line
