@@ -7,6 +7,10 @@
            hub, the epoch's other cameras, the hub to the subscriber); each worker's rate
   memory   the same pipeline for --minutes: resident memory of the hub and of each worker,
            first minute against last
+  snapshots  what an annotated snapshot costs against a frame's measurement, in this process
+           at the half and HD models; then the live pipeline for --seconds: the snapshots'
+           rate and size, what the hub's store keeps of them (away from its start and
+           stop, both events), per camera and hour, and the cost the workers report
 
 Prints figures, asserts nothing. `.venv/bin/python bench/pipeline.py --sections ingest,latency`
 (about 2 minutes); `--sections memory --minutes 30` for the soak.
@@ -38,7 +42,7 @@ from db.site import parse_site  # noqa: E402
 from worker import protocol  # noqa: E402
 
 TOPSIDE = [sys.executable, "-m", "console.cli"]
-SECTIONS = ("ingest", "latency", "memory")
+SECTIONS = ("ingest", "latency", "memory", "snapshots")
 LIVE_HZ = 30.0
 CAMERAS = 8
 
@@ -309,6 +313,96 @@ def run_memory(scenario: str, model: str, fps: float, minutes: float) -> dict:
     return {"minutes": minutes, "processes": out}
 
 
+def snapshot_cost(scenario: str, model_name: str, frames: int = 30) -> dict:
+    """ms of CameraMeasurer.measure and of making the snapshot (annotate, JPEG) per frame."""
+    from worker.calibration import camera_calibration
+    from worker.measure import CameraMeasurer
+    from worker.sim.bundle import scenario_renderer
+    from worker.sim.scenarios import CAMERA_MODELS, SCENARIOS
+    from worker.snapshot import annotate, snapshot_body
+
+    spec, model = SCENARIOS[scenario], CAMERA_MODELS[model_name]
+    motion = spec.motion()
+    with tempfile.TemporaryDirectory(prefix="topside-snap-") as tmp:
+        site = parse_site(write_live_site(scenario, model_name, 30.0, Path(tmp)))
+        cam = spec.layout.cameras[0]
+        camera = site.camera(cam.id)
+        measurer = CameraMeasurer(site, camera, camera_calibration(site, camera))
+        renderer = scenario_renderer(spec, cam, motion, model, 0)
+        pairs = {p.id: p for p in site.pairs}
+        meas_ms, snap_ms, sizes = [], [], []
+        for k in range(frames):
+            image = renderer.render(k / 30)
+            t0 = time.perf_counter()
+            result = measurer.measure(image, k / 30, k)
+            t1 = time.perf_counter()
+            small = annotate(image, result.detections, result.pairs, pairs, measurer.expected_ids)
+            body = snapshot_body(cam.id, k, k / 30, k, small)
+            t2 = time.perf_counter()
+            meas_ms.append(1000 * (t1 - t0))
+            snap_ms.append(1000 * (t2 - t1))
+            sizes.append(len(body["jpeg"]))
+    return {
+        "model": model_name,
+        "frame_px": [model.width_px, model.height_px],
+        "snap_px": [body["width_px"], body["height_px"]],
+        "measure_ms_p50": float(np.median(meas_ms)),
+        "snap_ms_p50": float(np.median(snap_ms)),
+        "snap_ms_p99": float(np.percentile(snap_ms, 99)),
+        "jpeg_kb_mean": float(np.mean(sizes)) / 1024,
+    }
+
+
+def run_snapshots(scenario: str, model: str, fps: float, seconds: float) -> dict:
+    """The live pipeline: every snapshot at a subscriber, and what the hub's store kept."""
+    with tempfile.TemporaryDirectory(prefix="topside-snaps-") as tmp:
+        procs, publish = start_pipeline(Path(tmp), scenario, model, fps)
+        sub = zmq.Context.instance().socket(zmq.SUB)
+        sub.connect(publish)
+        for prefix in (b"snap.", b"health."):
+            sub.setsockopt(zmq.SUBSCRIBE, prefix)
+        got: dict[str, list[int]] = {}
+        health: dict[str, dict] = {}
+        time.sleep(8.0)  # workers up, renderers warm
+        t0 = time.time()
+        while time.time() - t0 < seconds:
+            if not sub.poll(100):
+                continue
+            msg = protocol.decode(sub.recv_multipart())
+            if msg.kind == "snap" and time.time() - t0 > 2.0:  # past the cached ones
+                got.setdefault(msg.name, []).append(len(msg.body["jpeg"]))
+            elif msg.kind == "health":
+                health[msg.name] = msg.body
+        span_s = time.time() - t0 - 2.0
+        sub.close(0)
+        stop_all(procs)
+        db = sqlite_utils.Database(Path(tmp) / "store.sqlite")
+        rows = list(db.query("select camera, t_s, length(jpeg) as n from snapshots order by t_s"))
+        events = {
+            r["kind"]: r["n"]
+            for r in db.query("select kind, count(*) as n from events group by kind")
+        }
+        store_mb = (Path(tmp) / "store.sqlite").stat().st_size / 1e6
+    # Past the 30 s the hub's start holds and before the 30 s its stop keeps (both events).
+    first_s, last_s = (rows[0]["t_s"], rows[-1]["t_s"]) if rows else (0.0, 0.0)
+    steady = [r for r in rows if first_s + 35.0 < r["t_s"] < last_s - 35.0]
+    steady_s = last_s - first_s - 70.0
+    per_cam = {}
+    for cam, sizes in sorted(got.items()):
+        kept = [r["n"] for r in steady if r["camera"] == cam]
+        per_cam[cam] = {
+            "snapshots_per_s": len(sizes) / span_s,
+            "jpeg_kb_mean": float(np.mean(sizes)) / 1024,
+            "every_mb_per_h": sum(sizes) / span_s * 3600 / 1e6,
+            "kept_per_min": 60 * len(kept) / steady_s if steady_s > 0 else math.nan,
+            "kept_mb_per_h": sum(kept) / steady_s * 3600 / 1e6 if steady_s > 0 else math.nan,
+            "snap_ms": health.get(cam, {}).get("snap_ms"),
+            "proc_ms_p50": health.get(cam, {}).get("proc_ms_p50"),
+            "fps": health.get(cam, {}).get("fps"),
+        }
+    return {"seconds": seconds, "store_mb": store_mb, "events": events, "cameras": per_cam}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sections", default="ingest,latency")
@@ -363,6 +457,30 @@ def main(argv: list[str] | None = None) -> int:
                 f"memory {name}: {m['first_min_mb']:.1f} MB in the first minute, "
                 f"{m['last_min_mb']:.1f} MB in the last ({m['growth_pct']:+.1f} %)"
             )
+    if "snapshots" in sections:
+        result["snapshots"] = {"cost": [], "live": None}
+        for model in ("half", "hd"):
+            log(f"[snapshots] cost at {model}")
+            c = snapshot_cost(args.scenario, model)
+            result["snapshots"]["cost"].append(c)
+            print(
+                f"snapshot at {model} ({c['frame_px'][0]}x{c['frame_px'][1]} -> "
+                f"{c['snap_px'][0]}x{c['snap_px'][1]}): {c['snap_ms_p50']:.1f} ms p50, "
+                f"{c['snap_ms_p99']:.1f} ms p99, {c['jpeg_kb_mean']:.1f} kB; a frame's "
+                f"measurement {c['measure_ms_p50']:.1f} ms"
+            )
+        log(f"[snapshots] live pipeline for {args.seconds:g} s")
+        r = result["snapshots"]["live"] = run_snapshots(
+            args.scenario, args.model, args.fps, args.seconds
+        )
+        for cam, c in r["cameras"].items():
+            print(
+                f"snapshots {cam}: {c['snapshots_per_s']:.2f}/s of {c['jpeg_kb_mean']:.1f} kB "
+                f"({c['every_mb_per_h']:.0f} MB/h all), kept {c['kept_per_min']:.1f}/min "
+                f"({c['kept_mb_per_h']:.1f} MB/h); the worker's snapshot {c['snap_ms']} ms, "
+                f"frame {c['proc_ms_p50']} ms, {c['fps']} fps"
+            )
+        print(f"store after {args.seconds:g} s: {r['store_mb']:.1f} MB; events {r['events']}")
     if args.json_file:
         args.json_file.write_text(json.dumps(result, indent=1) + "\n")
     return 0

@@ -30,6 +30,9 @@ MAX_PENDING = 2_000_000  # rows held in memory while the store cannot be written
 MAX_PENDING_SNAPSHOTS = 600  # snapshots so held (tens of kB each)
 SNAPSHOT_EVERY_S = 10.0  # a session keeps one snapshot per camera this often...
 SNAPSHOT_AROUND_S = 30.0  # ...and every one from this long before an event to this long after
+# The events the pictures tell something of: a camera lost or back, a worker restarted, the hub
+# starting, stopping or failing, an alarm; not late or bad messages (links and clocks).
+SNAPSHOT_EVENTS = ("camera", "worker", "hub", "alarm")
 
 
 def site_id_for(db: sqlite_utils.Database, site: Site) -> int:
@@ -90,11 +93,10 @@ TABLES = {
 @dataclass
 class SnapshotRetention:
     """Which of the cameras' 1 Hz snapshots a session keeps: one per camera every every_s, and
-    every one from around_s before an event (a camera lost or back, a worker restarted, late or
-    bad messages, the hub starting or stopping) to around_s after it, and while a camera is
-    lost (hold() each tick). The snapshots of the last around_s not kept wait here, so that
-    the moments before an event are kept too. Times are the hub's clock, whatever the
-    workers' clocks say."""
+    every one from around_s before an event of SNAPSHOT_EVENTS to around_s after it, and while
+    a camera is lost (hold() each tick). The snapshots of the last around_s not kept wait
+    here, so that the moments before an event are kept too. Times are the hub's clock,
+    whatever the workers' clocks say."""
 
     every_s: float = SNAPSHOT_EVERY_S
     around_s: float = SNAPSHOT_AROUND_S
@@ -175,10 +177,12 @@ class Recorder:
         )  # fmt: skip
 
     def event(self, t_s: float, kind: str, source: str, text: str, data=None) -> None:
-        """An event at t_s (the hub's clock); the snapshots around it are kept."""
+        """An event at t_s (the hub's clock); of SNAPSHOT_EVENTS, the snapshots around it are
+        kept."""
         payload = None if data is None else json.dumps(data, default=str)
         self._add("events", (self.session_id, t_s, kind, source, text, payload))
-        self.hold_snapshots(t_s)
+        if kind in SNAPSHOT_EVENTS:
+            self.hold_snapshots(t_s)
 
     def snapshot(self, body: dict, received_s: float) -> None:
         """A decoded snap message (worker.protocol), kept if the retention says so."""

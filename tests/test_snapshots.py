@@ -162,14 +162,17 @@ def snap(camera: str, t_s: float, frame: int) -> list[bytes]:
 
 
 def test_a_session_keeps_a_snapshot_every_10_s_and_every_one_around_an_event(tmp_path):
-    """1 Hz snapshots of two cameras for 100 s, an event at 60 s: kept are one per camera every
-    10 s, and every one from 30 s before the event to 30 s after it. The windows run on the
+    """1 Hz snapshots of two cameras for 100 s, a camera lost at 60 s: kept are one per camera
+    every 10 s, and every one from 30 s before the loss to 30 s after it (late measurements at
+    45 s change nothing). The windows run on the
     hub's clock; the rows keep the workers' capture times."""
     db = open_store(tmp_path / "store.sqlite")
     site_id = db["sites"].insert({"name": "t"}).last_pk
     session = db["sessions"].insert({"site_id": site_id, "name": "t"}).last_pk
     rec = Recorder(db, session)
     for t in range(101):
+        if t == 45:  # links and clocks: the pictures do not tell
+            rec.event(1000.0 + t, "late", "c1", "camera c1: 3 measurements arrived late")
         if t == 60:
             rec.event(1000.0 + t, "camera", "c2", "camera c2: no heartbeat for 2.0 s")
         for cam in ("c1", "c2"):
