@@ -104,10 +104,25 @@ def setup(tmp_path):
         s.close(0)
 
 
+STARTED: list[subprocess.Popen] = []
+
+
+@pytest.fixture(autouse=True)
+def no_hub_outlives_its_test():
+    yield
+    while STARTED:
+        p = STARTED.pop()
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+
+
 def start(site, store, publish, *extra: str) -> subprocess.Popen:
-    """`topside hub` as its own process, as systemd runs it."""
+    """`topside hub` as its own process, as systemd runs it (killed after the test if it is
+    still running, whatever happened)."""
     args = ["hub", "--site", str(site.path), "--db", str(store), "--publish", publish, *extra]
     hub = subprocess.Popen([*TOPSIDE, *args], stderr=subprocess.PIPE, text=True)
+    STARTED.append(hub)
     time.sleep(1.5)  # started, subscriptions reached the publishers
     assert hub.poll() is None, hub.stderr.read()
     return hub
