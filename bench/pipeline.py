@@ -235,6 +235,10 @@ def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
         sub.close(0)
         stop_all(procs)
         frames = epoch_frames(Path(tmp) / "store.sqlite", [b for _, b in got])
+        replay = {
+            rule: hub_replay(Path(tmp), heartbeats=rule == "complete")
+            for rule in ("deadline", "complete")
+        }
     total, oldest, worker, others, hub = [], [], [], [], []
     for now, body in got:
         total.append(now - body["t_s"])
@@ -268,6 +272,66 @@ def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
         "worker_proc_ms": proc,
         "dropped": {k: v.get("dropped") for k, v in health.items()},
         "late": session.get("late"),
+        "hub_replay": replay,
+    }
+
+
+def hub_replay(folder: Path, heartbeats: bool) -> dict:
+    """The recorded arrivals (every measurement and heartbeat at the time the hub took it)
+    through a Hub in this process on that clock: how long after the epoch's newest capture
+    it is tracked, with the cameras known live (heartbeats: an epoch goes once all are past
+    it) or not (the latency deadline only, as before the hub knew better). The same
+    arrivals for both, whatever the load on the box was."""
+    from console.hub import Hub
+
+    db = sqlite_utils.Database(folder / "store.sqlite")
+    msgs: list[tuple[float, list[bytes]]] = []
+    frames: dict[tuple[str, int], dict] = {}
+    for r in db.query("select * from pair_measurements order by received_s"):
+        body = frames.setdefault(
+            (r["camera"], r["frame"]),
+            {"camera": r["camera"], "seq": r["seq"], "frame": r["frame"], "t_s": r["t_s"],
+             "pairs": [], "received_s": r["received_s"]},
+        )  # fmt: skip
+        body["pairs"].append(
+            {"pair": r["pair"], "cone": r["cone"], "offset_m": [r["dx_m"], r["dy_m"], r["dz_m"]],
+             "cov_m2": json.loads(r["cov_m2"]), "reproj_px": r["reproj_px"],
+             "jacket_px": r["jacket_px"], "topside_px": r["topside_px"],
+             "solution": r["solution"]}
+        )  # fmt: skip
+    for b in frames.values():
+        msgs.append((b.pop("received_s"), protocol.encode("meas", b["camera"], b)))
+    if heartbeats:
+        for r in db.query("select camera, body, received_s from health_samples"):
+            msgs.append(
+                (r["received_s"], protocol.encode("health", r["camera"], json.loads(r["body"])))
+            )
+    msgs.sort(key=lambda m: m[0])
+    with tempfile.TemporaryDirectory(prefix="topside-replay-") as tmp:
+        hub = Hub(
+            parse_site(folder / "site.toml"),
+            Path(tmp) / "store.sqlite",
+            publish=f"tcp://127.0.0.1:{free_port()}",
+        )
+        waited, i = [], 0
+        now = msgs[0][0]
+        end_s = msgs[-1][0] + 2.0
+        while now < end_s:
+            while i < len(msgs) and msgs[i][0] <= now:
+                hub.handle(msgs[i][1], msgs[i][0])
+                i += 1
+            for state in hub.tick(now):
+                if state.quality != "derived":
+                    waited.append(now - state.t_s)
+            now += 0.002  # the hub's loop wakes at each message; ticks 2 ms apart stand in
+        late = hub.stats.late
+        hub.close()
+    a = np.array(waited) * 1000
+    return {
+        "states": len(a),
+        "p50_ms": float(np.percentile(a, 50)) if a.size else math.nan,
+        "p99_ms": float(np.percentile(a, 99)) if a.size else math.nan,
+        "late": late,
     }
 
 
@@ -449,6 +513,16 @@ def main(argv: list[str] | None = None) -> int:
             "  worker measure ms p50 / p99: "
             + ", ".join(f"{k} {a} / {b}" for k, (a, b) in sorted(r["worker_proc_ms"].items()))
             + f"; dropped frames: {r['dropped']}; late measurements at the hub: {r['late']}"
+        )
+        print(
+            "  the same arrivals through a hub here, capture to tracked (p50 / p99 ms, late): "
+            + "; ".join(
+                f"{rule} {h['p50_ms']:.1f} / {h['p99_ms']:.1f}, {h['late']}"
+                for rule, h in (
+                    ("latency deadline only", r["hub_replay"]["deadline"]),
+                    ("as soon as every live camera is past it", r["hub_replay"]["complete"]),
+                )
+            )
         )
     if "memory" in sections:
         r = result["memory"] = run_memory(args.scenario, args.model, args.fps, args.minutes)

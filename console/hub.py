@@ -229,9 +229,9 @@ class Hub:
                             "recorded, not tracked (raise hub --latency-ms, or check the link "
                             "and clocks)"
                             if age_s > self.latency_s
-                            else "after its epoch was tracked without it (the camera had sent "
-                            f"nothing for {LIVE_S:g} s, so it was not waited for): recorded, "
-                            "not tracked"
+                            else "after its epoch was tracked without it (the camera was not "
+                            "known to be live then, so it was not waited for): recorded, not "
+                            "tracked"
                         )
                         self.recorder.event(
                             received_s,
@@ -270,8 +270,8 @@ class Hub:
     # ------------------------------------------------------------ time passing
 
     def tick(self, now: float) -> list[ConeState]:
-        """Tracks the epochs whose cameras have had time to arrive, watches the heartbeats,
-        flushes the recorder when due."""
+        """Tracks the epochs no camera can add to any more (or past the deadline), watches the
+        heartbeats, flushes the recorder when due."""
         states = self._track(now)
         if any(view.lost for view in self.cameras.values()):
             self.recorder.hold_snapshots(now)  # what the other cameras see meanwhile

@@ -2,6 +2,7 @@
 video publishes one per second of capture time, they decode and show the markers outlined and
 the pair joined, and the hub keeps them in its SQLite store as its retention says."""
 
+import sqlite3
 import subprocess
 import sys
 import time
@@ -14,7 +15,7 @@ import pytest
 import sqlite_utils
 
 from console.hub import Hub
-from db.record import Recorder
+from db.record import MAX_PENDING_SNAPSHOTS, Recorder, SnapshotRetention
 from db.site import Pair, parse_site
 from db.store import open_store
 from tests.test_hub import SITE, beat, feed
@@ -183,6 +184,29 @@ def test_a_session_keeps_a_snapshot_every_10_s_and_every_one_around_an_event(tmp
     for cam in ("c1", "c2"):
         got = [r["t_s"] for r in db["snapshots"].rows_where("camera = ?", [cam])]
         assert sorted(got) == [5000.0 + t for t in sorted(want)], cam
+
+
+def test_snapshots_held_while_the_store_cannot_be_written_are_capped(tmp_path):
+    """Another writer holds the store: the snapshots wait in memory, the oldest beyond
+    MAX_PENDING_SNAPSHOTS dropped and counted; once it lets go the rest are written."""
+    path = tmp_path / "store.sqlite"
+    db = open_store(path)
+    site_id = db["sites"].insert({"name": "t"}).last_pk
+    rec = Recorder(db, db["sessions"].insert({"site_id": site_id, "name": "t"}).last_pk)
+    rec.retention = SnapshotRetention(every_s=0.0)  # keep every one
+    db.execute("PRAGMA busy_timeout=0")
+    blocker = sqlite3.connect(path)
+    blocker.execute("BEGIN EXCLUSIVE")
+    n = MAX_PENDING_SNAPSHOTS + 50
+    for k in range(n):
+        rec.snapshot(snapshot_body("c1", k, 5000.0 + k, k, np.zeros((8, 8, 3), np.uint8)), k)
+    failed = rec.flush()
+    assert failed.error and "store write failed" in failed.error and failed.dropped == 50
+    blocker.rollback()
+    blocker.close()
+    assert not rec.flush().error
+    frames = sorted(r["frame"] for r in db["snapshots"].rows)
+    assert frames == list(range(50, n)) and rec.dropped == 50
 
 
 @pytest.fixture
