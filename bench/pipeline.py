@@ -4,7 +4,9 @@
            (30 Hz): messages sent, rows recorded, how far behind the hub ended, its CPU
   latency  simulated workers at 30 fps, their hub and a subscriber: capture to the fused
            cone offset at the subscriber, p50 / p99, and where it goes (the worker to the
-           hub, the epoch's other cameras, the hub to the subscriber); each worker's rate
+           hub, the epoch's other cameras, the hub to the subscriber); each worker's rate;
+           then the recorded arrivals through a hub in this process at several latencies,
+           with its deadline only and closing an epoch once every live camera is past it
   memory   the same pipeline for --minutes: resident memory of the hub and of each worker,
            first minute against last
   snapshots  what an annotated snapshot costs against a frame's measurement, in this process
@@ -44,6 +46,7 @@ from worker import protocol  # noqa: E402
 TOPSIDE = [sys.executable, "-m", "console.cli"]
 SECTIONS = ("ingest", "latency", "memory", "snapshots")
 LIVE_HZ = 30.0
+REPLAY_LATENCY_MS = (50.0, 250.0, 1000.0)
 CAMERAS = 8
 
 
@@ -174,21 +177,19 @@ def run_ingest(factor: float, seconds: float) -> dict:
         }
 
 
-def start_pipeline(folder: Path, scenario: str, model: str, fps: float):
+def start_pipeline(folder: Path, scenario: str, model: str, fps: float, extra: dict | None = None):
+    """The hub and a worker per camera; extra: {"hub": [...], "worker": [...]} more arguments."""
+    extra = extra or {}
     site_path = write_live_site(scenario, model, fps, folder)
     site = parse_site(site_path)
     store = folder / "store.sqlite"
     publish = f"tcp://127.0.0.1:{free_port()}"
-    procs = {
-        "hub": subprocess.Popen(
-            [*TOPSIDE, "hub", "--site", str(site_path), "--db", str(store), "--publish", publish],
-            stderr=subprocess.DEVNULL,
-        )
-    }
+    hub = [*TOPSIDE, "hub", "--site", str(site_path), "--db", str(store), "--publish", publish]
+    procs = {"hub": subprocess.Popen([*hub, *extra.get("hub", [])], stderr=subprocess.DEVNULL)}
     for cam in site.cameras:
+        worker = [*TOPSIDE, "worker", "--camera", cam.id, "--site", str(site_path)]
         procs[cam.id] = subprocess.Popen(
-            [*TOPSIDE, "worker", "--camera", cam.id, "--site", str(site_path)],
-            stderr=subprocess.DEVNULL,
+            [*worker, *extra.get("worker", [])], stderr=subprocess.DEVNULL
         )
     return procs, publish
 
@@ -203,7 +204,9 @@ def stop_all(procs: dict[str, subprocess.Popen]) -> None:
             p.kill()
 
 
-def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
+def run_latency(
+    scenario: str, model: str, fps: float, seconds: float, extra: dict | None = None
+) -> dict:
     """Capture to fused cone at a subscriber, and where the time goes. Per epoch (a cone state's
     t_s is the capture time of the epoch's newest frame; also counted from its oldest, up to a
     window earlier), from the hub's store: when the newest frame
@@ -212,7 +215,7 @@ def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
     (the hub waiting for its cameras to move past the epoch, or its deadline; tracking; the
     republishing)."""
     with tempfile.TemporaryDirectory(prefix="topside-latency-") as tmp:
-        procs, publish = start_pipeline(Path(tmp), scenario, model, fps)
+        procs, publish = start_pipeline(Path(tmp), scenario, model, fps, extra)
         sub = zmq.Context.instance().socket(zmq.SUB)
         sub.connect(publish)
         for prefix in (b"cone.", b"health.", b"session."):
@@ -236,7 +239,8 @@ def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
         stop_all(procs)
         frames = epoch_frames(Path(tmp) / "store.sqlite", [b for _, b in got])
         replay = {
-            rule: hub_replay(Path(tmp), heartbeats=rule == "complete")
+            f"{rule} {ms:g}": hub_replay(Path(tmp), rule == "complete", ms)
+            for ms in REPLAY_LATENCY_MS
             for rule in ("deadline", "complete")
         }
     total, oldest, worker, others, hub = [], [], [], [], []
@@ -276,12 +280,13 @@ def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
     }
 
 
-def hub_replay(folder: Path, heartbeats: bool) -> dict:
+def hub_replay(folder: Path, heartbeats: bool, latency_ms: float) -> dict:
     """The recorded arrivals (every measurement and heartbeat at the time the hub took it)
-    through a Hub in this process on that clock: how long after the epoch's newest capture
-    it is tracked, with the cameras known live (heartbeats: an epoch goes once all are past
-    it) or not (the latency deadline only, as before the hub knew better). The same
-    arrivals for both, whatever the load on the box was."""
+    through a Hub in this process on that clock, at a latency of latency_ms: how long after
+    the epoch's newest capture it is tracked, and how many measurements came too late for
+    their epoch, with the cameras known live (heartbeats: an epoch goes once all are past it)
+    or not (the deadline only, as the hub did before). The same arrivals for both, whatever
+    the load on the box was."""
     from console.hub import Hub
 
     db = sqlite_utils.Database(folder / "store.sqlite")
@@ -312,6 +317,7 @@ def hub_replay(folder: Path, heartbeats: bool) -> dict:
             parse_site(folder / "site.toml"),
             Path(tmp) / "store.sqlite",
             publish=f"tcp://127.0.0.1:{free_port()}",
+            latency_s=latency_ms / 1000,
         )
         waited, i = [], 0
         now = msgs[0][0]
@@ -477,9 +483,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--minutes", type=float, default=30.0)
     p.add_argument("--json-file", type=Path)
+    p.add_argument(
+        "--hub-latency-ms", type=float, help="the hub's --latency-ms (default: the hub's own)"
+    )
+    p.add_argument("--track", action="store_true", help="workers with --track")
     args = p.parse_args(argv)
     result = {}
     sections = args.sections.split(",")
+    extra = {
+        "hub": [] if args.hub_latency_ms is None else ["--latency-ms", f"{args.hub_latency_ms:g}"],
+        "worker": ["--track"] if args.track else [],
+    }
     if "ingest" in sections:
         log(f"[ingest] 8 cameras at {args.factor:g} x {LIVE_HZ:g} Hz for {args.seconds:g} s")
         r = result["ingest"] = run_ingest(args.factor, args.seconds)
@@ -490,7 +504,9 @@ def main(argv: list[str] | None = None) -> int:
         )
     if "latency" in sections:
         log(f"[latency] {args.scenario}, {args.model} at {args.fps:g} fps, {args.seconds:g} s")
-        r = result["latency"] = run_latency(args.scenario, args.model, args.fps, args.seconds)
+        r = result["latency"] = run_latency(
+            args.scenario, args.model, args.fps, args.seconds, extra
+        )
         print(
             f"latency capture -> fused cone at a subscriber: p50 {r['latency_ms_p50']:.1f} ms, "
             f"p99 {r['latency_ms_p99']:.1f} ms over {r['samples']} cone states (from the "
@@ -515,13 +531,15 @@ def main(argv: list[str] | None = None) -> int:
             + f"; dropped frames: {r['dropped']}; late measurements at the hub: {r['late']}"
         )
         print(
-            "  the same arrivals through a hub here, capture to tracked (p50 / p99 ms, late): "
+            "  the same arrivals through a hub here, capture to tracked p50 / p99 ms and late "
+            "measurements, at a --latency-ms of "
             + "; ".join(
-                f"{rule} {h['p50_ms']:.1f} / {h['p99_ms']:.1f}, {h['late']}"
-                for rule, h in (
-                    ("latency deadline only", r["hub_replay"]["deadline"]),
-                    ("as soon as every live camera is past it", r["hub_replay"]["complete"]),
-                )
+                f"{ms:g}: deadline only {d['p50_ms']:.1f} / {d['p99_ms']:.1f}, {d['late']}"
+                f" - as soon as complete {c['p50_ms']:.1f} / {c['p99_ms']:.1f}, {c['late']}"
+                for ms in REPLAY_LATENCY_MS
+                for d, c in [
+                    (r["hub_replay"][f"deadline {ms:g}"], r["hub_replay"][f"complete {ms:g}"])
+                ]
             )
         )
     if "memory" in sections:
