@@ -4,9 +4,15 @@
            (30 Hz): messages sent, rows recorded, how far behind the hub ended, its CPU
   latency  simulated workers at 30 fps, their hub and a subscriber: capture to the fused
            cone offset at the subscriber, p50 / p99, and where it goes (the worker to the
-           hub, the epoch's other cameras, the hub to the subscriber); each worker's rate
+           hub, the epoch's other cameras, the hub to the subscriber); each worker's rate;
+           then the recorded arrivals through a hub in this process at several latencies,
+           with its deadline only and closing an epoch once every live camera is past it
   memory   the same pipeline for --minutes: resident memory of the hub and of each worker,
            first minute against last
+  snapshots  what an annotated snapshot costs against a frame's measurement, in this process
+           at the half and HD models; then the live pipeline for --seconds: the snapshots'
+           rate and size, what the hub's store keeps of them (away from its start and
+           stop, both events), per camera and hour, and the cost the workers report
 
 Prints figures, asserts nothing. `.venv/bin/python bench/pipeline.py --sections ingest,latency`
 (about 2 minutes); `--sections memory --minutes 30` for the soak.
@@ -38,8 +44,9 @@ from db.site import parse_site  # noqa: E402
 from worker import protocol  # noqa: E402
 
 TOPSIDE = [sys.executable, "-m", "console.cli"]
-SECTIONS = ("ingest", "latency", "memory")
+SECTIONS = ("ingest", "latency", "memory", "snapshots")
 LIVE_HZ = 30.0
+REPLAY_LATENCY_MS = (50.0, 250.0, 1000.0)
 CAMERAS = 8
 
 
@@ -170,21 +177,19 @@ def run_ingest(factor: float, seconds: float) -> dict:
         }
 
 
-def start_pipeline(folder: Path, scenario: str, model: str, fps: float):
+def start_pipeline(folder: Path, scenario: str, model: str, fps: float, extra: dict | None = None):
+    """The hub and a worker per camera; extra: {"hub": [...], "worker": [...]} more arguments."""
+    extra = extra or {}
     site_path = write_live_site(scenario, model, fps, folder)
     site = parse_site(site_path)
     store = folder / "store.sqlite"
     publish = f"tcp://127.0.0.1:{free_port()}"
-    procs = {
-        "hub": subprocess.Popen(
-            [*TOPSIDE, "hub", "--site", str(site_path), "--db", str(store), "--publish", publish],
-            stderr=subprocess.DEVNULL,
-        )
-    }
+    hub = [*TOPSIDE, "hub", "--site", str(site_path), "--db", str(store), "--publish", publish]
+    procs = {"hub": subprocess.Popen([*hub, *extra.get("hub", [])], stderr=subprocess.DEVNULL)}
     for cam in site.cameras:
+        worker = [*TOPSIDE, "worker", "--camera", cam.id, "--site", str(site_path)]
         procs[cam.id] = subprocess.Popen(
-            [*TOPSIDE, "worker", "--camera", cam.id, "--site", str(site_path)],
-            stderr=subprocess.DEVNULL,
+            [*worker, *extra.get("worker", [])], stderr=subprocess.DEVNULL
         )
     return procs, publish
 
@@ -199,7 +204,9 @@ def stop_all(procs: dict[str, subprocess.Popen]) -> None:
             p.kill()
 
 
-def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
+def run_latency(
+    scenario: str, model: str, fps: float, seconds: float, extra: dict | None = None
+) -> dict:
     """Capture to fused cone at a subscriber, and where the time goes. Per epoch (a cone state's
     t_s is the capture time of the epoch's newest frame; also counted from its oldest, up to a
     window earlier), from the hub's store: when the newest frame
@@ -208,7 +215,7 @@ def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
     (the hub waiting for its cameras to move past the epoch, or its deadline; tracking; the
     republishing)."""
     with tempfile.TemporaryDirectory(prefix="topside-latency-") as tmp:
-        procs, publish = start_pipeline(Path(tmp), scenario, model, fps)
+        procs, publish = start_pipeline(Path(tmp), scenario, model, fps, extra)
         sub = zmq.Context.instance().socket(zmq.SUB)
         sub.connect(publish)
         for prefix in (b"cone.", b"health.", b"session."):
@@ -231,6 +238,11 @@ def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
         sub.close(0)
         stop_all(procs)
         frames = epoch_frames(Path(tmp) / "store.sqlite", [b for _, b in got])
+        replay = {
+            f"{rule} {ms:g}": hub_replay(Path(tmp), rule == "complete", ms)
+            for ms in REPLAY_LATENCY_MS
+            for rule in ("deadline", "complete")
+        }
     total, oldest, worker, others, hub = [], [], [], [], []
     for now, body in got:
         total.append(now - body["t_s"])
@@ -264,6 +276,68 @@ def run_latency(scenario: str, model: str, fps: float, seconds: float) -> dict:
         "worker_proc_ms": proc,
         "dropped": {k: v.get("dropped") for k, v in health.items()},
         "late": session.get("late"),
+        "hub_replay": replay,
+    }
+
+
+def hub_replay(folder: Path, heartbeats: bool, latency_ms: float) -> dict:
+    """The recorded arrivals (every measurement and heartbeat at the time the hub took it)
+    through a Hub in this process on that clock, at a latency of latency_ms: how long after
+    the epoch's newest capture it is tracked, and how many measurements came too late for
+    their epoch, with the cameras known live (heartbeats: an epoch goes once all are past it)
+    or not (the deadline only, as the hub did before). The same arrivals for both, whatever
+    the load on the box was."""
+    from console.hub import Hub
+
+    db = sqlite_utils.Database(folder / "store.sqlite")
+    msgs: list[tuple[float, list[bytes]]] = []
+    frames: dict[tuple[str, int], dict] = {}
+    for r in db.query("select * from pair_measurements order by received_s"):
+        body = frames.setdefault(
+            (r["camera"], r["frame"]),
+            {"camera": r["camera"], "seq": r["seq"], "frame": r["frame"], "t_s": r["t_s"],
+             "pairs": [], "received_s": r["received_s"]},
+        )  # fmt: skip
+        body["pairs"].append(
+            {"pair": r["pair"], "cone": r["cone"], "offset_m": [r["dx_m"], r["dy_m"], r["dz_m"]],
+             "cov_m2": json.loads(r["cov_m2"]), "reproj_px": r["reproj_px"],
+             "jacket_px": r["jacket_px"], "topside_px": r["topside_px"],
+             "solution": r["solution"]}
+        )  # fmt: skip
+    for b in frames.values():
+        msgs.append((b.pop("received_s"), protocol.encode("meas", b["camera"], b)))
+    if heartbeats:
+        for r in db.query("select camera, body, received_s from health_samples"):
+            msgs.append(
+                (r["received_s"], protocol.encode("health", r["camera"], json.loads(r["body"])))
+            )
+    msgs.sort(key=lambda m: m[0])
+    with tempfile.TemporaryDirectory(prefix="topside-replay-") as tmp:
+        hub = Hub(
+            parse_site(folder / "site.toml"),
+            Path(tmp) / "store.sqlite",
+            publish=f"tcp://127.0.0.1:{free_port()}",
+            latency_s=latency_ms / 1000,
+        )
+        waited, i = [], 0
+        now = msgs[0][0]
+        end_s = msgs[-1][0] + 2.0
+        while now < end_s:
+            while i < len(msgs) and msgs[i][0] <= now:
+                hub.handle(msgs[i][1], msgs[i][0])
+                i += 1
+            for state in hub.tick(now):
+                if state.quality != "derived":
+                    waited.append(now - state.t_s)
+            now += 0.002  # the hub's loop wakes at each message; ticks 2 ms apart stand in
+        late = hub.stats.late
+        hub.close()
+    a = np.array(waited) * 1000
+    return {
+        "states": len(a),
+        "p50_ms": float(np.percentile(a, 50)) if a.size else math.nan,
+        "p99_ms": float(np.percentile(a, 99)) if a.size else math.nan,
+        "late": late,
     }
 
 
@@ -309,6 +383,96 @@ def run_memory(scenario: str, model: str, fps: float, minutes: float) -> dict:
     return {"minutes": minutes, "processes": out}
 
 
+def snapshot_cost(scenario: str, model_name: str, frames: int = 30) -> dict:
+    """ms of CameraMeasurer.measure and of making the snapshot (annotate, JPEG) per frame."""
+    from worker.calibration import camera_calibration
+    from worker.measure import CameraMeasurer
+    from worker.sim.bundle import scenario_renderer
+    from worker.sim.scenarios import CAMERA_MODELS, SCENARIOS
+    from worker.snapshot import annotate, snapshot_body
+
+    spec, model = SCENARIOS[scenario], CAMERA_MODELS[model_name]
+    motion = spec.motion()
+    with tempfile.TemporaryDirectory(prefix="topside-snap-") as tmp:
+        site = parse_site(write_live_site(scenario, model_name, 30.0, Path(tmp)))
+        cam = spec.layout.cameras[0]
+        camera = site.camera(cam.id)
+        measurer = CameraMeasurer(site, camera, camera_calibration(site, camera))
+        renderer = scenario_renderer(spec, cam, motion, model, 0)
+        pairs = {p.id: p for p in site.pairs}
+        meas_ms, snap_ms, sizes = [], [], []
+        for k in range(frames):
+            image = renderer.render(k / 30)
+            t0 = time.perf_counter()
+            result = measurer.measure(image, k / 30, k)
+            t1 = time.perf_counter()
+            small = annotate(image, result.detections, result.pairs, pairs, measurer.expected_ids)
+            body = snapshot_body(cam.id, k, k / 30, k, small)
+            t2 = time.perf_counter()
+            meas_ms.append(1000 * (t1 - t0))
+            snap_ms.append(1000 * (t2 - t1))
+            sizes.append(len(body["jpeg"]))
+    return {
+        "model": model_name,
+        "frame_px": [model.width_px, model.height_px],
+        "snap_px": [body["width_px"], body["height_px"]],
+        "measure_ms_p50": float(np.median(meas_ms)),
+        "snap_ms_p50": float(np.median(snap_ms)),
+        "snap_ms_p99": float(np.percentile(snap_ms, 99)),
+        "jpeg_kb_mean": float(np.mean(sizes)) / 1024,
+    }
+
+
+def run_snapshots(scenario: str, model: str, fps: float, seconds: float) -> dict:
+    """The live pipeline: every snapshot at a subscriber, and what the hub's store kept."""
+    with tempfile.TemporaryDirectory(prefix="topside-snaps-") as tmp:
+        procs, publish = start_pipeline(Path(tmp), scenario, model, fps)
+        sub = zmq.Context.instance().socket(zmq.SUB)
+        sub.connect(publish)
+        for prefix in (b"snap.", b"health."):
+            sub.setsockopt(zmq.SUBSCRIBE, prefix)
+        got: dict[str, list[int]] = {}
+        health: dict[str, dict] = {}
+        time.sleep(8.0)  # workers up, renderers warm
+        t0 = time.time()
+        while time.time() - t0 < seconds:
+            if not sub.poll(100):
+                continue
+            msg = protocol.decode(sub.recv_multipart())
+            if msg.kind == "snap" and time.time() - t0 > 2.0:  # past the cached ones
+                got.setdefault(msg.name, []).append(len(msg.body["jpeg"]))
+            elif msg.kind == "health":
+                health[msg.name] = msg.body
+        span_s = time.time() - t0 - 2.0
+        sub.close(0)
+        stop_all(procs)
+        db = sqlite_utils.Database(Path(tmp) / "store.sqlite")
+        rows = list(db.query("select camera, t_s, length(jpeg) as n from snapshots order by t_s"))
+        events = {
+            r["kind"]: r["n"]
+            for r in db.query("select kind, count(*) as n from events group by kind")
+        }
+        store_mb = (Path(tmp) / "store.sqlite").stat().st_size / 1e6
+    # Past the 30 s the hub's start holds and before the 30 s its stop keeps (both events).
+    first_s, last_s = (rows[0]["t_s"], rows[-1]["t_s"]) if rows else (0.0, 0.0)
+    steady = [r for r in rows if first_s + 35.0 < r["t_s"] < last_s - 35.0]
+    steady_s = last_s - first_s - 70.0
+    per_cam = {}
+    for cam, sizes in sorted(got.items()):
+        kept = [r["n"] for r in steady if r["camera"] == cam]
+        per_cam[cam] = {
+            "snapshots_per_s": len(sizes) / span_s,
+            "jpeg_kb_mean": float(np.mean(sizes)) / 1024,
+            "every_mb_per_h": sum(sizes) / span_s * 3600 / 1e6,
+            "kept_per_min": 60 * len(kept) / steady_s if steady_s > 0 else math.nan,
+            "kept_mb_per_h": sum(kept) / steady_s * 3600 / 1e6 if steady_s > 0 else math.nan,
+            "snap_ms": health.get(cam, {}).get("snap_ms"),
+            "proc_ms_p50": health.get(cam, {}).get("proc_ms_p50"),
+            "fps": health.get(cam, {}).get("fps"),
+        }
+    return {"seconds": seconds, "store_mb": store_mb, "events": events, "cameras": per_cam}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sections", default="ingest,latency")
@@ -319,9 +483,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--minutes", type=float, default=30.0)
     p.add_argument("--json-file", type=Path)
+    p.add_argument(
+        "--hub-latency-ms", type=float, help="the hub's --latency-ms (default: the hub's own)"
+    )
+    p.add_argument("--track", action="store_true", help="workers with --track")
     args = p.parse_args(argv)
     result = {}
     sections = args.sections.split(",")
+    extra = {
+        "hub": [] if args.hub_latency_ms is None else ["--latency-ms", f"{args.hub_latency_ms:g}"],
+        "worker": ["--track"] if args.track else [],
+    }
     if "ingest" in sections:
         log(f"[ingest] 8 cameras at {args.factor:g} x {LIVE_HZ:g} Hz for {args.seconds:g} s")
         r = result["ingest"] = run_ingest(args.factor, args.seconds)
@@ -332,7 +504,9 @@ def main(argv: list[str] | None = None) -> int:
         )
     if "latency" in sections:
         log(f"[latency] {args.scenario}, {args.model} at {args.fps:g} fps, {args.seconds:g} s")
-        r = result["latency"] = run_latency(args.scenario, args.model, args.fps, args.seconds)
+        r = result["latency"] = run_latency(
+            args.scenario, args.model, args.fps, args.seconds, extra
+        )
         print(
             f"latency capture -> fused cone at a subscriber: p50 {r['latency_ms_p50']:.1f} ms, "
             f"p99 {r['latency_ms_p99']:.1f} ms over {r['samples']} cone states (from the "
@@ -356,6 +530,18 @@ def main(argv: list[str] | None = None) -> int:
             + ", ".join(f"{k} {a} / {b}" for k, (a, b) in sorted(r["worker_proc_ms"].items()))
             + f"; dropped frames: {r['dropped']}; late measurements at the hub: {r['late']}"
         )
+        print(
+            "  the same arrivals through a hub here, capture to tracked p50 / p99 ms and late "
+            "measurements, at a --latency-ms of "
+            + "; ".join(
+                f"{ms:g}: deadline only {d['p50_ms']:.1f} / {d['p99_ms']:.1f}, {d['late']}"
+                f" - as soon as complete {c['p50_ms']:.1f} / {c['p99_ms']:.1f}, {c['late']}"
+                for ms in REPLAY_LATENCY_MS
+                for d, c in [
+                    (r["hub_replay"][f"deadline {ms:g}"], r["hub_replay"][f"complete {ms:g}"])
+                ]
+            )
+        )
     if "memory" in sections:
         r = result["memory"] = run_memory(args.scenario, args.model, args.fps, args.minutes)
         for name, m in sorted(r["processes"].items()):
@@ -363,6 +549,30 @@ def main(argv: list[str] | None = None) -> int:
                 f"memory {name}: {m['first_min_mb']:.1f} MB in the first minute, "
                 f"{m['last_min_mb']:.1f} MB in the last ({m['growth_pct']:+.1f} %)"
             )
+    if "snapshots" in sections:
+        result["snapshots"] = {"cost": [], "live": None}
+        for model in ("half", "hd"):
+            log(f"[snapshots] cost at {model}")
+            c = snapshot_cost(args.scenario, model)
+            result["snapshots"]["cost"].append(c)
+            print(
+                f"snapshot at {model} ({c['frame_px'][0]}x{c['frame_px'][1]} -> "
+                f"{c['snap_px'][0]}x{c['snap_px'][1]}): {c['snap_ms_p50']:.1f} ms p50, "
+                f"{c['snap_ms_p99']:.1f} ms p99, {c['jpeg_kb_mean']:.1f} kB; a frame's "
+                f"measurement {c['measure_ms_p50']:.1f} ms"
+            )
+        log(f"[snapshots] live pipeline for {args.seconds:g} s")
+        r = result["snapshots"]["live"] = run_snapshots(
+            args.scenario, args.model, args.fps, args.seconds
+        )
+        for cam, c in r["cameras"].items():
+            print(
+                f"snapshots {cam}: {c['snapshots_per_s']:.2f}/s of {c['jpeg_kb_mean']:.1f} kB "
+                f"({c['every_mb_per_h']:.0f} MB/h all), kept {c['kept_per_min']:.1f}/min "
+                f"({c['kept_mb_per_h']:.1f} MB/h); the worker's snapshot {c['snap_ms']} ms, "
+                f"frame {c['proc_ms_p50']} ms, {c['fps']} fps"
+            )
+        print(f"store after {args.seconds:g} s: {r['store_mb']:.1f} MB; events {r['events']}")
     if args.json_file:
         args.json_file.write_text(json.dumps(result, indent=1) + "\n")
     return 0

@@ -3,7 +3,7 @@ republishes the state for any number of consoles.
 
     workers --PUB/SUB--> hub --XPUB--> consoles
                           |
-                          +--> SQLite (sessions, raw pairs, cones, health, events)
+                          +--> SQLite (sessions, raw pairs, cones, health, events, snapshots)
 
 Recording never depends on a console: the hub runs headless (systemd/topside-hub.service) and a
 console that joins late gets the last message of every topic at once (a last-value cache on the
@@ -243,11 +243,11 @@ class Hub:
             self._decode_error(f"{msg.kind}.{msg.name}: camera not in the site", received_s)
             return
         body = msg.body
-        if msg.kind in ("meas", "health") and body["camera"] != msg.name:
+        if body["camera"] != msg.name:
             text = f"{msg.kind}.{msg.name}: field camera is {body['camera'][:40]!r}"
             self._decode_error(text, received_s)
             return
-        if msg.kind == "meas" and body["t_s"] > received_s + FUTURE_S:
+        if msg.kind in ("meas", "snap") and body["t_s"] > received_s + FUTURE_S:
             ahead = body["t_s"] - received_s
             self._decode_error(
                 f"{msg.kind}.{msg.name}: capture time {ahead:.3g} s ahead", received_s
@@ -293,9 +293,9 @@ class Hub:
                             "recorded, not tracked (raise hub --latency-ms, or check the link "
                             "and clocks)"
                             if age_s > self.latency_s
-                            else "after its epoch was tracked without it (the camera had sent "
-                            f"nothing for {LIVE_S:g} s, so it was not waited for): recorded, "
-                            "not tracked"
+                            else "after its epoch was tracked without it (the camera was not "
+                            "known to be live then, so it was not waited for): recorded, not "
+                            "tracked"
                         )
                         self.recorder.event(
                             received_s,
@@ -313,6 +313,7 @@ class Hub:
             self.recorder.health(body, received_s)
             self._publish("health", msg.name, {**body, **self._seen_by_hub(view), "lost": False})
         else:
+            self.recorder.snapshot(body, received_s)
             self.cache[frames[0]] = frames
             self.pub.send_multipart(frames)
 
@@ -338,9 +339,11 @@ class Hub:
     # ------------------------------------------------------------ time passing
 
     def tick(self, now: float) -> list[ConeState]:
-        """Tracks the epochs whose cameras have had time to arrive, watches the heartbeats,
-        flushes the recorder when due."""
+        """Tracks the epochs no camera can add to any more (or past the deadline), watches the
+        heartbeats, flushes the recorder when due."""
         states = self._track(now)
+        if any(view.lost for view in self.cameras.values()):
+            self.recorder.hold_snapshots(now)  # what the other cameras see meanwhile
         for name, view in self.cameras.items():
             if view.last_heartbeat_s is None or view.lost:
                 continue

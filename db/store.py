@@ -203,6 +203,25 @@ def m004_levers(db: sqlite_utils.Database) -> None:
 
 
 @migrations()
+def m005_snapshots(db: sqlite_utils.Database) -> None:
+    """The cameras' annotated snapshots (worker/snapshot.py), as the hub keeps them
+    (db/record.py SnapshotRetention): t_s the capture time, jpeg the image."""
+    db["snapshots"].create(
+        {
+            "session_id": int,
+            "t_s": float,
+            "camera": str,
+            "frame": int,
+            "width_px": int,
+            "height_px": int,
+            "jpeg": bytes,
+        },
+        foreign_keys=[("session_id", "sessions", "id")],
+    )
+    db["snapshots"].create_index(["session_id", "camera", "t_s"])
+
+
+@migrations()
 def m006_alarms(db: sqlite_utils.Database) -> None:
     """Every transition of every alarm: raised, acknowledged (by whom), shelved, cleared."""
     db["alarm_log"].create(

@@ -27,6 +27,7 @@ from tests.test_hub import SITE, free_port, meas, start, stop, subscriber
 from worker import protocol
 
 RECORDED = ("cone_offsets", "pair_measurements", "health_samples", "alarm_log", "events")
+TABLES = (*RECORDED, "snapshots")  # the snapshots' JPEGs are files of their own
 
 
 def stored_rows(store: Path, table: str) -> list[tuple]:
@@ -55,7 +56,7 @@ def test_sessions_lists_the_recorded_session_with_its_rows(sim_session):
     (s,) = json.loads(r.stdout)
     db = sqlite_utils.Database(sim_session)
     assert s["id"] == 1 and s["site"] == "demo c2-p5" and s["open"]
-    assert s["rows"] == {t: db[t].count for t in RECORDED}
+    assert s["rows"] == {t: db[t].count for t in TABLES}
     assert s["rows"]["cone_offsets"] > 100 and s["rows"]["pair_measurements"] > 50
     text = topside("sessions", "--db", sim_session).stdout
     assert "demo c2-p5" in text and "open" in text
@@ -63,8 +64,8 @@ def test_sessions_lists_the_recorded_session_with_its_rows(sim_session):
 
 def test_the_csv_export_holds_every_row_exactly_and_its_manifest_verifies(sim_session, csv_export):
     manifest = json.loads((csv_export / "manifest.json").read_text())
-    assert list(manifest["tables"]) == list(RECORDED)
-    assert manifest["skipped_tables"] == {"snapshots": "not in this store"}
+    assert list(manifest["tables"]) == list(TABLES)
+    assert manifest["skipped_tables"] == {}
     for table in RECORDED:
         cols, rows = stored_rows(sim_session, table)
         with (csv_export / f"{table}.csv").open(newline="") as fh:
@@ -91,12 +92,12 @@ def test_the_csv_export_holds_every_row_exactly_and_its_manifest_verifies(sim_se
     assert manifest["session"]["started_s"] == session["started_s"]
     assert manifest["software"]["recorded_by"] == session["software"]
     assert set(manifest["software"]["workers"]) == set(manifest["calibrations"])
-    first = min(db.execute(f"select min(t_s) from {t}").fetchone()[0] for t in RECORDED)
-    last = max(db.execute(f"select max(t_s) from {t}").fetchone()[0] for t in RECORDED)
+    first = min(db.execute(f"select min(t_s) from {t}").fetchone()[0] for t in TABLES)
+    last = max(db.execute(f"select max(t_s) from {t}").fetchone()[0] for t in TABLES)
     assert manifest["time_span"]["first_t_s"] == first
     assert manifest["time_span"]["last_t_s"] == last
 
-    names = {p.relative_to(csv_export).as_posix() for p in csv_export.rglob("*")}
+    names = {p.relative_to(csv_export).as_posix() for p in csv_export.rglob("*") if p.is_file()}
     assert names == {*(f["path"] for f in manifest["files"]), "manifest.json", "SHA256SUMS"}
     for f in manifest["files"]:
         data = (csv_export / f["path"]).read_bytes()
@@ -104,13 +105,20 @@ def test_the_csv_export_holds_every_row_exactly_and_its_manifest_verifies(sim_se
         if "table" in f:
             assert f["rows"] == manifest["tables"][f["table"]]["rows"]
     rows = sum(int(f.get("rows", 0)) for f in manifest["files"])  # as the console counts them
-    assert rows == sum(sqlite_utils.Database(sim_session)[t].count for t in RECORDED)
+    assert rows == sum(sqlite_utils.Database(sim_session)[t].count for t in TABLES)
+    snaps = db.execute("select jpeg from snapshots order by rowid").fetchall()
+    assert len(snaps) > 0 and manifest["tables"]["snapshots"]["blob_files"] == len(snaps)
+    with (csv_export / "snapshots.csv").open(newline="") as fh:
+        files = [r["jpeg"] for r in csv.DictReader(fh)]
+    assert [(csv_export / f).read_bytes() for f in files] == [j for (j,) in snaps]
     assert mode(csv_export) == 0o700
-    assert {mode(p) for p in csv_export.iterdir()} == {0o600}
+    assert {mode(p) for p in csv_export.rglob("*") if p.is_file()} == {0o600}
+    assert {mode(p) for p in csv_export.rglob("*") if p.is_dir()} == {0o700}
     assert {mode(p) for p in sim_session.parent.glob("topside.sqlite*")} == {0o600}
 
     r = topside("verify", csv_export)
-    assert r.returncode == 0 and "OK: 6 files and the manifest" in r.stdout, r.stdout + r.stderr
+    n = len(manifest["files"])
+    assert r.returncode == 0 and f"OK: {n} files and the manifest" in r.stdout, r.stdout + r.stderr
 
 
 def test_a_jsonl_export_keeps_nulls_and_numbers_and_reports_its_progress(sim_session, tmp_path):
@@ -183,6 +191,7 @@ def test_tables_of_later_migrations_are_exported_and_their_images_become_files(
     cv2.putText(image, "A", (20, 50), cv2.FONT_HERSHEY_SIMPLEX, 1.5, (255, 255, 255), 2)
     jpeg = cv2.imencode(".jpg", image)[1].tobytes()
     t0 = db.execute("select min(t_s) from cone_offsets").fetchone()[0]
+    recorded = db["snapshots"].count  # the workers' own, as the hub kept them
     db["snapshots"].insert_all(
         {"session_id": 1, "t_s": t0 + k, "camera": "stern-a", "jpeg": jpeg} for k in range(3)
     )
@@ -194,9 +203,9 @@ def test_tables_of_later_migrations_are_exported_and_their_images_become_files(
     manifest = export_session(store, 1, tmp_path / "out")
     assert list(manifest["tables"]) == [*SESSION_TABLES, "tide_samples"]
     assert manifest["skipped_tables"] == {}
-    assert manifest["tables"]["snapshots"]["blob_files"] == 3
+    assert manifest["tables"]["snapshots"]["blob_files"] == recorded + 3
     with (tmp_path / "out" / "snapshots.csv").open(newline="") as fh:
-        rows = list(csv.DictReader(fh))
+        rows = [r for r in csv.DictReader(fh) if r["frame"] == ""]  # the three put in here
     assert [r["camera"] for r in rows] == ["stern-a"] * 3
     for r in rows:
         back = cv2.imread(str(tmp_path / "out" / r["jpeg"]))

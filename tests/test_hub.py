@@ -104,10 +104,25 @@ def setup(tmp_path):
         s.close(0)
 
 
+STARTED: list[subprocess.Popen] = []
+
+
+@pytest.fixture(autouse=True)
+def no_hub_outlives_its_test():
+    yield
+    while STARTED:
+        p = STARTED.pop()
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+
+
 def start(site, store, publish, *extra: str) -> subprocess.Popen:
-    """`topside hub` as its own process, as systemd runs it."""
+    """`topside hub` as its own process, as systemd runs it (killed after the test if it is
+    still running, whatever happened)."""
     args = ["hub", "--site", str(site.path), "--db", str(store), "--publish", publish, *extra]
     hub = subprocess.Popen([*TOPSIDE, *args], stderr=subprocess.PIPE, text=True)
+    STARTED.append(hub)
     time.sleep(1.5)  # started, subscriptions reached the publishers
     assert hub.poll() is None, hub.stderr.read()
     return hub
@@ -223,13 +238,16 @@ def test_a_late_console_gets_the_current_state_at_once_and_the_session_resumes(s
 
 
 def cone_states(console: zmq.Socket, n: int) -> list[dict]:
-    """The next n cone states at a console; fails if they do not come."""
+    """The next n cone states at a console (other messages passed over); fails if they do not
+    come."""
     out = []
     while len(out) < n:
         try:
-            out.append(protocol.decode(console.recv_multipart()).body)
+            msg = protocol.decode(console.recv_multipart())
         except zmq.Again:
             pytest.fail(f"{len(out)} of {n} cone states came: {[b['t_s'] for b in out]}")
+        if msg.kind == "cone":
+            out.append(msg.body)
     return out
 
 
@@ -241,14 +259,18 @@ def test_an_epoch_closes_once_every_live_camera_is_past_it_and_waits_for_one_beh
     site, store, pubs, publish = setup
     hub = start(site, store, publish, "--latency-ms", "60000")
     console = subscriber(publish, b"cone.")
-    time.sleep(0.5)  # the subscription reached the hub
+    console.setsockopt(zmq.SUBSCRIBE, b"health.")
+    for cam in pubs:  # as a worker does, a heartbeat before the first frame
+        pubs[cam].send_multipart(beat(cam, 0, time.time()))
+    heard = {protocol.decode(console.recv_multipart()).name for _ in pubs}
+    assert heard == set(pubs)  # the hub knows both are live; the console is subscribed
     t0 = time.time()
     t = [t0 + k / 30 for k in range(200)]
     sent = 0
 
     def send(cam: str, k: int) -> None:
         nonlocal sent
-        pubs[cam].send_multipart(beat(cam, k, time.time()))
+        pubs[cam].send_multipart(beat(cam, k + 1, time.time()))
         lag = 0.005 if cam == "cam2" else 0.0
         pubs[cam].send_multipart(meas(cam, k, t[k] + lag, (0.1, -0.2, 1.5)))
         sent += 1
