@@ -100,6 +100,34 @@ def test_no_false_candidate_in_the_background_decodes():
         assert not ok
 
 
+def test_busier_backgrounds_keep_the_markers_and_give_a_detector_more_to_examine(real_data):
+    """ "structure" (steelwork, gratings, waves) and a tiled photograph stand in for a real deck:
+    far more quad candidates than the scenarios' clutter, the same markers at the same corners."""
+    model = CAMERA_MODELS["half"]  # 960x540: the photograph's own scale, tiled
+    spec, cam, clutter = _renderer("c1-p5", "stern-a1", model)
+    photo = cv2.imread(str(real_data / "aruco" / "choriginal.jpg"))
+    t_s = spec.trajectory().duration_s * 0.3
+    detector = _detector()
+
+    def seen(renderer) -> tuple[dict[int, np.ndarray], int]:
+        corners, ids, rejected = detector.detectMarkers(renderer.render(t_s))
+        ids = np.empty(0, int) if ids is None else ids.ravel()
+        return {int(i): c.reshape(4, 2) for i, c in zip(ids, corners, strict=True)}, len(rejected)
+
+    want, few = seen(clutter)
+    for background in ("structure", photo):
+        renderer = build_renderer(spec.layout, cam, spec.trajectory(), model, background=background)
+        got, many = seen(renderer)
+        assert set(got) == set(want), background if isinstance(background, str) else "photo"
+        for marker_id, corners in got.items():
+            assert np.abs(corners - want[marker_id]).max() < 0.5, marker_id
+        assert many >= 3 * few, (many, few)
+    h, w = photo.shape[:2]
+    tiled = build_renderer(spec.layout, cam, spec.trajectory(), model, background=photo).background
+    assert tiled.shape[0] > h and np.array_equal(tiled[:h, :w], photo)
+    assert np.array_equal(tiled[h : 2 * h, :w], photo[: min(h, tiled.shape[0] - h)])
+
+
 THESIS_FITS = {n for n, s in SCENARIOS.items() if s.layout.envelope == "p5-7"}
 
 

@@ -208,8 +208,10 @@ def build_renderer(
     occluders: Sequence[OccluderSpec] = (),
     drone_motion: bool = True,
     duration_s: float | None = None,
+    background: str | np.ndarray = "clutter",
 ) -> CameraRenderer:
-    """One camera of a scene; duration_s is the scene's length the occluders' timing refers to."""
+    """One camera of a scene; duration_s is the scene's length the occluders' timing refers to;
+    background as CameraRenderer takes it (the scenarios' is "clutter")."""
     motion = _as_motion(motion)
     return CameraRenderer(
         calibration_for(model, cam),
@@ -221,6 +223,7 @@ def build_renderer(
         motion=camera_motion_hook(cam, seed) if drone_motion else None,
         occluders=scene_occluders(layout, cam, motion, occluders, duration_s),
         effects=effects,
+        background=background,
     )
 
 

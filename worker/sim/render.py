@@ -71,6 +71,11 @@ class Occluder:
 class CameraRenderer:
     """One camera looking at markers and panels; see the module docstring for the method.
 
+    `background` is what lies behind the panels and plates: "clutter" (sky, sea and a little
+    steel), "structure" (the same with steelwork, gratings, ladders, a wave-textured sea and rust:
+    the many edges of a real deck, which cost a full-frame detector its time), "plain" grey, or
+    a BGR image tiled over the frame (a photograph). "clutter" is the scenarios' and bundles'.
+
     `motion` is the hook for drone drift and shake: a pose at t applied on top of `pose`
     (position added, rotation pre-multiplied). None holds the camera still.
     """
@@ -87,7 +92,7 @@ class CameraRenderer:
         noise_sigma: float = 2.0,
         supersample: int = 2,
         motion: Callable[[float], Pose] | None = None,
-        clutter: bool = True,
+        background: str | np.ndarray = "clutter",
         occluders: Sequence[Occluder] = (),
         effects: ImageEffects | None = None,
     ):
@@ -109,12 +114,8 @@ class CameraRenderer:
         self._maps, self._offset_px, ideal_size = _distortion_maps(self.K, self.dist, self.size_px)
         self.K_ideal = self.K.copy()
         self.K_ideal[:2, 2] += self._offset_px
-        rng = np.random.default_rng([self.seed, 1])
-        w, h = ideal_size
-        self.background = (
-            clutter_background(w, h, rng, self.dictionary)
-            if clutter
-            else np.full((h, w, 3), 128, np.uint8)
+        self.background = make_background(
+            background, ideal_size, np.random.default_rng([self.seed, 1]), self.dictionary
         )
         self._pipeline = EffectsPipeline(self.effects, self.size_px, self.seed)
         sigma = self.effects.noise_sigma(noise_sigma)
@@ -339,6 +340,28 @@ def _noise_bank(
 
 # ---------------------------------------------------------------- background
 
+BACKGROUNDS = ("clutter", "structure", "plain")
+
+
+def make_background(
+    kind: str | np.ndarray,
+    size_px: tuple[int, int],
+    rng: np.random.Generator,
+    dictionary: cv2.aruco.Dictionary,
+) -> np.ndarray:
+    """The ideal image's background, (h, w, 3) uint8: a kind of BACKGROUNDS or an image tiled."""
+    w, h = size_px
+    if isinstance(kind, np.ndarray):
+        if kind.ndim != 3 or kind.shape[2] != 3 or kind.dtype != np.uint8:
+            raise ValueError(f"a background image must be (h, w, 3) uint8, not {kind.shape}")
+        reps = (math.ceil(h / kind.shape[0]), math.ceil(w / kind.shape[1]), 1)
+        return np.ascontiguousarray(np.tile(kind, reps)[:h, :w])
+    if kind == "plain":
+        return np.full((h, w, 3), 128, np.uint8)
+    if kind in ("clutter", "structure"):
+        return clutter_background(w, h, rng, dictionary, structure=kind == "structure")
+    raise ValueError(f"unknown background '{kind}' (known: {', '.join(BACKGROUNDS)}, an image)")
+
 
 def dictionary_codes(dictionary: cv2.aruco.Dictionary) -> np.ndarray:
     """All codes in all four rotations: (n_ids * 4, bits * bits) uint8."""
@@ -375,10 +398,16 @@ def _codes_cached(dictionary: cv2.aruco.Dictionary) -> np.ndarray:
 
 
 def clutter_background(
-    w: int, h: int, rng: np.random.Generator, dictionary: cv2.aruco.Dictionary, n_false: int = 6
+    w: int,
+    h: int,
+    rng: np.random.Generator,
+    dictionary: cv2.aruco.Dictionary,
+    n_false: int = 6,
+    structure: bool = False,
 ) -> np.ndarray:
     """Sky, sea and steel with dark structure, lines, text and square false candidates that do
-    not decode: (h, w, 3) uint8. Made once per camera."""
+    not decode: (h, w, 3) uint8. Made once per camera. With structure, a deck's steelwork and a
+    textured sea on top (drawn after the rest, so without it the image is the same)."""
     horizon = int(h * rng.uniform(0.2, 0.45))
     rows = np.arange(h, dtype=np.float32)[:, None]
     sky = np.array([205, 185, 165], np.float32) + (rows / max(horizon, 1))[..., None] * 20
@@ -419,7 +448,118 @@ def clutter_background(
     img = cv2.GaussianBlur(img, (0, 0), 0.7)
     for _ in range(n_false):
         _draw_false_candidate(img, rng, dictionary, scale)
+    if structure:
+        _draw_structure(img, rng, horizon, scale)
     return img
+
+
+def _noise_field(
+    rng: np.random.Generator, w: int, h: int, cell_px: tuple[float, float]
+) -> np.ndarray:
+    """Smooth noise of unit spread, (h, w) float32, with features about cell_px (x, y) big."""
+    gw, gh = max(2, math.ceil(w / cell_px[0]) + 1), max(2, math.ceil(h / cell_px[1]) + 1)
+    coarse = rng.normal(0.0, 1.0, (gh, gw)).astype(np.float32)
+    field = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+    return field / max(float(field.std()), 1e-6)
+
+
+def _draw_structure(img: np.ndarray, rng: np.random.Generator, horizon: int, scale: float) -> None:
+    """Waves and glints on the sea, then steelwork in front: trusses of tubes and beams,
+    gratings, ladders, handrails, deck blocks with windows and rust, a fine texture over all."""
+    h, w = img.shape[:2]
+    sea = img[horizon:]
+    sh = sea.shape[0]
+    if sh > 0:  # wavelets stretched along the horizon, finer towards it, and whitecaps
+        near = np.linspace(0.3, 1.0, sh, dtype=np.float32)[:, None]
+        waves = sum(
+            _noise_field(rng, w, sh, (cx * scale, cy * scale)) * a
+            for cx, cy, a in ((60, 10, 10.0), (18, 4, 8.0), (7, 2.5, 6.0))
+        )
+        caps = np.clip(waves - 2.4 * float(waves.std()), 0, None) * 6.0
+        shade = (waves + caps) * near
+        img[horizon:] = np.clip(sea + shade[..., None], 0, 255).astype(np.uint8)
+    for _ in range(int(rng.integers(3, 6))):  # trusses: legs, beams and braces
+        x0, y0 = int(rng.integers(-w // 8, w)), int(rng.integers(-h // 8, h))
+        bay_w, bay_h = (int(v * scale) for v in rng.integers(90, 260, size=2))
+        bays_x, bays_y = int(rng.integers(2, 6)), int(rng.integers(2, 5))
+        tone = int(rng.integers(40, 170))
+        leg = max(3, int(rng.integers(6, 22) * scale))
+        for i in range(bays_x + 1):
+            x = x0 + i * bay_w
+            _tube(img, (x, y0), (x, y0 + bays_y * bay_h), leg, tone)
+        for j in range(bays_y + 1):
+            y = y0 + j * bay_h
+            _tube(img, (x0, y), (x0 + bays_x * bay_w, y), max(2, leg * 2 // 3), tone)
+        for i in range(bays_x):
+            for j in range(bays_y):
+                a = (x0 + i * bay_w, y0 + j * bay_h)
+                b = (a[0] + bay_w, a[1] + bay_h)
+                if (i + j) % 2:
+                    a, b = (a[0], b[1]), (b[0], a[1])
+                _tube(img, a, b, max(2, leg // 2), tone)
+    for _ in range(int(rng.integers(3, 7))):  # gratings: a field of small dark cells
+        x0, y0 = int(rng.integers(0, w)), int(rng.integers(horizon, h))
+        pitch = max(4, int(rng.integers(8, 18) * scale))
+        nx, ny = int(rng.integers(10, 40)), int(rng.integers(4, 14))
+        tone = int(rng.integers(90, 180))
+        cv2.rectangle(img, (x0, y0), (x0 + nx * pitch, y0 + ny * pitch), (tone,) * 3, -1)
+        dark = (tone // 3,) * 3
+        for i in range(nx):
+            for j in range(ny):
+                p = (x0 + i * pitch + pitch // 5, y0 + j * pitch + pitch // 5)
+                q = (x0 + (i + 1) * pitch - pitch // 5, y0 + (j + 1) * pitch - pitch // 5)
+                cv2.rectangle(img, p, q, dark, -1)
+    for _ in range(int(rng.integers(3, 7))):  # ladders and handrails
+        x0, y0 = int(rng.integers(0, w)), int(rng.integers(0, h))
+        length = int(rng.integers(120, 500) * scale)
+        width = int(rng.integers(25, 60) * scale)
+        rung = max(6, int(rng.integers(12, 30) * scale))
+        thick = max(1, int(3 * scale))
+        tone = (40, int(rng.integers(150, 210)), int(rng.integers(190, 240)))  # yellow, BGR
+        vertical = bool(rng.random() < 0.5)
+        a = (x0, y0 + length) if vertical else (x0 + length, y0)
+        off = (width, 0) if vertical else (0, width)
+        cv2.line(img, (x0, y0), a, tone, thick, cv2.LINE_AA)
+        cv2.line(img, (x0 + off[0], y0 + off[1]), (a[0] + off[0], a[1] + off[1]), tone, thick)
+        for t in range(0, length, rung):
+            p = (x0, y0 + t) if vertical else (x0 + t, y0)
+            cv2.line(img, p, (p[0] + off[0], p[1] + off[1]), tone, thick, cv2.LINE_AA)
+    for _ in range(int(rng.integers(2, 5))):  # deck blocks: windows, doors, stiffeners
+        x0, y0 = int(rng.integers(0, w)), int(rng.integers(0, h))
+        bw, bh = (int(v * scale) for v in rng.integers(150, 450, size=2))
+        tone = int(rng.integers(150, 230))
+        cv2.rectangle(img, (x0, y0), (x0 + bw, y0 + bh), (tone, tone, tone - 10), -1)
+        pitch = max(8, int(rng.integers(20, 45) * scale))
+        for x in range(x0 + pitch // 2, x0 + bw - pitch // 2, pitch):
+            for y in range(y0 + pitch // 2, y0 + bh - pitch // 2, 2 * pitch):
+                q = (x + pitch // 2, y + pitch // 2)
+                cv2.rectangle(img, (x, y), q, (60, 55, 50), -1)
+        for x in range(x0, x0 + bw, max(3, pitch // 3)):
+            cv2.line(img, (x, y0), (x, y0 + bh), (tone - 35,) * 3, 1)
+    rust = _noise_field(rng, w, h, (40 * scale, 40 * scale))
+    grain = rng.normal(0.0, 4.0, (h, w)).astype(np.float32)
+    grain = cv2.GaussianBlur(grain, (0, 0), 0.8)
+    steel = np.clip(rust - 1.0, 0, None)[..., None] * np.array([-16.0, -8.0, 2.0], np.float32)
+    out = img.astype(np.float32) + steel + grain[..., None]
+    img[:] = np.clip(out, 0, 255).astype(np.uint8)
+
+
+def _tube(img: np.ndarray, a: tuple[int, int], b: tuple[int, int], width: int, tone: int) -> None:
+    """A tubular member: dark rim, its body, a highlight along one side."""
+    cv2.line(img, a, b, (tone // 2,) * 3, width + 2, cv2.LINE_AA)
+    cv2.line(img, a, b, (tone, tone, tone + 5), width, cv2.LINE_AA)
+    d = np.array(b, float) - np.array(a, float)
+    n = np.array([-d[1], d[0]]) / max(float(np.hypot(*d)), 1.0) * width / 4
+    lift = tuple(int(v) for v in n)
+    high = (min(255, tone + 60),) * 3
+    cv2.line(
+        img,
+        (a[0] + lift[0], a[1] + lift[1]),
+        (b[0] + lift[0], b[1] + lift[1]),
+        high,
+        max(1, width // 4),
+        cv2.LINE_AA,
+    )
 
 
 def _draw_false_candidate(
