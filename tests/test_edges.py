@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from worker.detect import detect, make_detector, read_image, to_gray
-from worker.edges import refine_corners
+from worker.edges import _median, refine_corners
 from worker.sim.bundle import build_renderer
 from worker.sim.scenarios import SCENARIOS, scaled_hd
 
@@ -99,3 +99,17 @@ def test_something_dark_along_part_of_an_edge_is_left_out_of_the_fit():
     edge_err = np.linalg.norm(refined - true, axis=1)
     assert edge_err.max() < 0.09, edge_err  # 0.065 px measured; 0.116 without dropping
     assert edge_err.mean() < sub_err.mean()
+
+
+def test_the_four_edges_are_fitted_with_numpys_medians_row_by_row():
+    """All four edges are fitted at once; each row's median over its kept points is np.median's,
+    for odd and even counts and a single point."""
+    rng = np.random.default_rng(4)
+    values = rng.normal(size=(5, 24))
+    keep = rng.random((5, 24)) < 0.6
+    keep[0] = True  # even
+    keep[1] = False
+    keep[1, 7] = True  # one
+    keep[2, :] = np.arange(24) < 13  # odd
+    want = [np.median(v[k]) for v, k in zip(values, keep, strict=True)]
+    assert np.array_equal(_median(values, keep), want)

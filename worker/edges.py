@@ -34,19 +34,31 @@ def _distort(normalised: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndar
     return img.reshape(-1, 2)
 
 
-def _edge_points(gray: np.ndarray, a: np.ndarray, b: np.ndarray, reach_px: float) -> np.ndarray:
-    """Sub-pixel points of the step edge between corners a and b (image px), (n, 2)."""
+def _median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The median of each row's values where mask holds (np.median's, row by row), (rows,)."""
+    ordered = np.sort(np.where(mask, values, np.inf), axis=1)
+    n = mask.sum(axis=1)
+    rows = np.arange(len(values))
+    lo, hi = ordered[rows, np.maximum(n - 1, 0) // 2], ordered[rows, n // 2]
+    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
+
+
+def _edge_points(
+    gray: np.ndarray, a: np.ndarray, b: np.ndarray, reach_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel points of the step edges from corners a to b (image px, (4, 2) each), all four
+    edges in one go: points (4, SAMPLES_PER_EDGE, 2) and which of them are kept (4, n)."""
     along = b - a
-    length = float(np.linalg.norm(along))
-    u = along / length
-    normal = np.array([-u[1], u[0]])
+    u = along / np.linalg.norm(along, axis=1, keepdims=True)
+    normal = np.stack([-u[:, 1], u[:, 0]], axis=1)  # (4, 2)
     s = np.linspace(END_MARGIN, 1 - END_MARGIN, SAMPLES_PER_EDGE)
     offsets = np.arange(-reach_px, reach_px + 1e-9, STEP_PX)
-    base = a + np.outer(s, along)  # (n, 2)
-    grid = base[:, None, :] + offsets[None, :, None] * normal  # (n, m, 2)
-    map_x = grid[..., 0].astype(np.float32)
-    map_y = grid[..., 1].astype(np.float32)
-    profile = cv2.remap(gray, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    base = a[:, None, :] + s[None, :, None] * along[:, None, :]  # (4, n, 2)
+    grid = base[:, :, None, :] + offsets[None, None, :, None] * normal[:, None, None, :]
+    grid = grid.reshape(4 * SAMPLES_PER_EDGE, len(offsets), 2).astype(np.float32)
+    profile = cv2.remap(
+        gray, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
     profile = profile.astype(np.float64)
     # The step's position from its area: with the two plateau levels at the ends of the profile,
     # the normalised profile integrates to the distance from one end to the edge. Unlike the
@@ -57,52 +69,61 @@ def _edge_points(gray: np.ndarray, a: np.ndarray, b: np.ndarray, reach_px: float
     contrast = hi_side - lo_side
     q = (profile - lo_side[:, None]) / np.where(np.abs(contrast) < 1e-9, 1.0, contrast)[:, None]
     area = np.trapezoid(np.clip(q, -0.2, 1.2), dx=STEP_PX, axis=1)
-    pos = offsets[-1] - area
+    pos = (offsets[-1] - area).reshape(4, SAMPLES_PER_EDGE)
+    strength = np.abs(contrast).reshape(4, SAMPLES_PER_EDGE)
+    every = np.ones_like(strength, dtype=bool)
     # Keep only clean steps: enough contrast, and the edge well inside the profile.
-    keep = (np.abs(contrast) > 0.5 * np.median(np.abs(contrast))) & (np.abs(pos) < 0.8 * reach_px)
-    return base[keep] + np.outer(pos[keep], normal)
+    keep = (strength > 0.5 * _median(strength, every)[:, None]) & (np.abs(pos) < 0.8 * reach_px)
+    return base + pos[..., None] * normal[:, None, :], keep
 
 
-def _fit_line(points: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """Total least squares line n.x = c through (n, 2) points, refitted without the points
-    that lie off it (something dark in the quiet zone along part of an edge); None when too
-    few points are left."""
-    keep = np.ones(len(points), bool)
+def _line_normals(points: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Total least squares lines n.x = c through each row's kept points: the normal of the
+    least spread (the smallest principal axis, as an SVD of the centred points gives it up to
+    its sign), (rows, 2), and c (rows,)."""
+    w = keep[..., None].astype(np.float64)
+    centre = (points * w).sum(axis=1) / np.maximum(w.sum(axis=1), 1.0)
+    d = (points - centre[:, None, :]) * w
+    sxx, syy = (d[..., 0] ** 2).sum(axis=1), (d[..., 1] ** 2).sum(axis=1)
+    sxy = (d[..., 0] * d[..., 1]).sum(axis=1)
+    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # the direction of the most spread
+    n = np.stack([-np.sin(theta), np.cos(theta)], axis=1)
+    return n, (n * centre).sum(axis=1)
+
+
+def _fit_lines(points: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Total least squares lines n.x = c through each row of (rows, n, 2) points where keep
+    holds, refitted without the points that lie off them (something dark in the quiet zone
+    along part of an edge); None when any line has too few points left."""
+    valid = keep
     for _ in range(2):
-        centre = points[keep].mean(axis=0)
-        _, _, vt = np.linalg.svd(points[keep] - centre)
-        n = vt[1]
-        c = float(n @ centre)
-        dev = points @ n - c
-        mad = float(np.median(np.abs(dev[keep] - np.median(dev[keep]))))
-        keep = np.abs(dev) <= max(3.0 * 1.4826 * mad, OUTLIER_FLOOR)
-        if keep.sum() < SAMPLES_PER_EDGE // 2:
+        n, c = _line_normals(points, keep)
+        dev = (points * n[:, None, :]).sum(axis=2) - c[:, None]
+        spread = np.abs(dev - _median(dev, keep)[:, None])
+        mad = _median(spread, keep)
+        keep = valid & (np.abs(dev) <= np.maximum(3.0 * 1.4826 * mad, OUTLIER_FLOOR)[:, None])
+        if np.any(keep.sum(axis=1) < SAMPLES_PER_EDGE // 2):
             return None
-    centre = points[keep].mean(axis=0)
-    _, _, vt = np.linalg.svd(points[keep] - centre)
-    return vt[1], float(vt[1] @ centre)
+    return _line_normals(points, keep)
 
 
 def _corners_from_edges(
     gray: np.ndarray, c: np.ndarray, K: np.ndarray, dist: np.ndarray, reach_px: float
 ) -> np.ndarray | None:
-    lines = []
-    for i in range(4):
-        pts = _edge_points(gray, c[i], c[(i + 1) % 4], reach_px)
-        if len(pts) < SAMPLES_PER_EDGE // 2:
-            return None
-        line = _fit_line(_normalised(pts, K, dist))
-        if line is None:
-            return None
-        lines.append(line)
-    out = np.empty((4, 2))
-    for i in range(4):
-        (n1, c1), (n2, c2) = lines[i - 1], lines[i]
-        A = np.array([n1, n2])
-        if abs(np.linalg.det(A)) < 1e-12:
-            return None
-        out[i] = np.linalg.solve(A, [c1, c2])
-    return _distort(out, K, dist)
+    points_px, keep = _edge_points(gray, c, np.roll(c, -1, axis=0), reach_px)
+    if np.any(keep.sum(axis=1) < SAMPLES_PER_EDGE // 2):
+        return None
+    points = np.zeros_like(points_px)
+    points[keep] = _normalised(points_px[keep], K, dist)
+    lines = _fit_lines(points, keep)
+    if lines is None:
+        return None
+    n, cs = lines
+    A = np.stack([np.roll(n, 1, axis=0), n], axis=1)  # corner i: edges i - 1 and i
+    if np.any(np.abs(np.linalg.det(A)) < 1e-12):
+        return None
+    rhs = np.stack([np.roll(cs, 1), cs], axis=1)
+    return _distort(np.linalg.solve(A, rhs[..., None])[..., 0], K, dist)
 
 
 def refine_corners(
