@@ -247,6 +247,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 cameras=args.camera,
                 progress=bar,
                 cones={"filter": args.filter, "fusion": args.fusion} if args.cones else None,
+                tracking=args.track,
             )
     except (ReplayError, SiteError, KeyError) as exc:
         raise UserError(str(exc).strip("'\"")) from None
@@ -483,6 +484,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=CORNERS,
         default="edges",
         help="edges: corners from the four fitted marker edges (default); subpix: ArUco's own",
+    )
+    rep.add_argument(
+        "--track",
+        action="store_true",
+        help="detect markers as `topside worker --track` does: in crops round each marker's "
+        "last place, new ones by a scan spread over frames (worker/track.py); default: the "
+        "whole frame",
     )
     rep.add_argument(
         "--cones",

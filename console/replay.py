@@ -95,19 +95,23 @@ def replay(
     cameras: list[str] | None = None,
     progress: Callable[[str, int, int], None] | None = None,
     cones: dict | None = None,
+    tracking: bool = False,
 ) -> int:
-    """Writes one row per frame and pair seen; returns the number of rows.
+    """Writes one row per frame and pair seen; returns the number of rows. With tracking, each
+    camera's markers are detected as `topside worker --track` does (worker/track.py).
 
     Single markers (thesis F.2), when the site has any, go to singles_path(out). With `cones`
     (ConeTracker options, {} for the defaults) `out` gets the tracked cones, one row per epoch
     and cone, and the raw pair rows go to pairs_path(out): raw data apart from derived.
     """
     if cones is None:
-        return _replay_pairs(bundle, out, method, corners, cameras, progress, None)
+        return _replay_pairs(bundle, out, method, corners, cameras, progress, None, tracking)
     site = load_bundle_site(Path(bundle))
     tracker = ConeTracker(site, **cones)
     measurements: list[PairMeasurement] = []
-    _replay_pairs(bundle, pairs_path(out), method, corners, cameras, progress, measurements)
+    _replay_pairs(
+        bundle, pairs_path(out), method, corners, cameras, progress, measurements, tracking
+    )
     states = tracker.run(measurements)
     with out.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, CONE_COLUMNS)
@@ -125,6 +129,7 @@ def _replay_pairs(
     cameras: list[str] | None,
     progress: Callable[[str, int, int], None] | None,
     keep: list[PairMeasurement] | None,
+    tracking: bool = False,
 ) -> int:
     site = load_bundle_site(Path(bundle))
     chosen = [site.camera(c) for c in cameras] if cameras else list(site.cameras)
@@ -152,7 +157,9 @@ def _replay_pairs(
             singles = csv.DictWriter(fh, SINGLE_COLUMNS)
             singles.writeheader()
         for cam, calib, source, total in plan:
-            measurer = CameraMeasurer(site, cam, calib, method=method, corners=corners)
+            measurer = CameraMeasurer(
+                site, cam, calib, method=method, corners=corners, tracking=tracking
+            )
             try:
                 for index, t_s, image in source.frames():
                     result = measurer.measure(image, t_s, index)
