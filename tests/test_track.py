@@ -24,6 +24,10 @@ DEPTH_M = 8.0
 K = np.array([[F_PX, 0.0, (W_PX - 1) / 2], [0.0, F_PX, (H_PX - 1) / 2], [0.0, 0.0, 1.0]])
 CORNER_TOL_PX = 0.05
 EDGES_TOL_PX = 0.03
+# Halved crops: corners from cornerSubPix at full resolution, started elsewhere than the full
+# frame's (which stops at the detector's 0.1 px accuracy); the edge corners agree far closer.
+HALVED_TOL_PX = 0.1
+HALVED_EDGES_TOL_PX = 0.01
 # A path gives a marker's centre (px) at a frame, None while it is out of view.
 Path = Callable[[int], tuple[float, float] | None]
 
@@ -232,6 +236,53 @@ def test_it_is_a_drop_in_for_the_detector_worker_detect_calls(detector):
         _assert_same(via_detect, twin.detect(gray), f"frame {k}")
 
 
+@pytest.mark.parametrize(
+    ("crop_module_px", "halved", "tol_px"),
+    [(0.0, 0, CORNER_TOL_PX), (8.0, 2, HALVED_TOL_PX)],
+    ids=["full-resolution", "halved"],
+)
+def test_big_markers_are_found_in_their_own_crops(detector, crop_module_px, halved, tol_px):
+    """Markers 230-260 px wide (29-33 px a module): a crop's margin (a quarter side and 24 px)
+    is then under 0.35 sides, close enough for the crop's edge to close the background round the
+    plate into a quad the detector groups with the marker. Found in their own crops on every
+    frame all the same: at full resolution with the full frame's corners; halved once (the 0.5 m
+    marker beside them not) to HALVED_TOL_PX, the edge corners to HALVED_EDGES_TOL_PX."""
+    renderer = _renderer(
+        [
+            _marker(10, 1.8, _moving(330.0, 330.0, du=2.0, dv=0.5)),
+            _marker(14, 2.0, _moving(930.0, 360.0, du=-1.5)),
+            _marker(26, 0.5, _moving(600.0, 660.0), tilt_deg=0.0),
+        ]
+    )
+    config = TrackConfig(crop_module_px=crop_module_px)
+    tracker = TrackingDetector(make_detector(), {10, 14, 26}, config)
+    modules = detector.getDictionary().markerSize + 2
+    for k, gray in _frames(renderer, 8):
+        got, want = tracker.detect(gray), detect(detector, gray)
+        _assert_same(got, want, f"frame {k}", tol_px)
+        if k > 0:
+            assert tracker.stats.crops == 3 and tracker.stats.halved == halved, tracker.stats
+            assert tracker.stats.retries == 0 and tracker.stats.acquired == [], tracker.stats
+        for a, b in zip(got, want, strict=True):
+            ea = refine_detection(gray, a, K, np.zeros(5), modules)
+            eb = refine_detection(gray, b, K, np.zeros(5), modules)
+            assert ea.refined and eb.refined, (k, a.marker_id)
+            err = float(np.abs(ea.corners_px - eb.corners_px).max())
+            assert err < HALVED_EDGES_TOL_PX, (k, a.marker_id, err)
+
+
+def test_a_halved_crop_is_grown_inside_the_image_to_whole_halvings():
+    tracker = TrackingDetector(make_detector(), EXPECTED)
+    tracker.detect(np.full((H_PX, W_PX), 128, np.uint8))
+    for box in [(101, 33, 250, 180), (1200, 650, W_PX, H_PX), (0, 0, 37, 9)]:
+        for halvings in (1, 2, 3):
+            x0, y0, x1, y1 = tracker._fit_box(box, halvings)
+            f = 2**halvings
+            assert (x1 - x0) % f == 0 and (y1 - y0) % f == 0, (box, halvings)
+            assert 0 <= x0 <= box[0] and 0 <= y0 <= box[1], (box, halvings)
+            assert box[2] <= x1 <= W_PX and box[3] <= y1 <= H_PX, (box, halvings)
+
+
 def test_overlapping_boxes_are_merged_into_one_crop():
     groups = merge_boxes([(0, 0, 10, 10), (50, 50, 60, 60), (5, 5, 20, 20), (19, 0, 30, 6)])
     assert sorted((box, sorted(members)) for box, members in groups) == [
@@ -272,3 +323,24 @@ def test_camera_measurer_measures_the_same_with_the_tracker_in_place_of_its_dete
         assert [p.pair for p in got.pairs] == [p.pair for p in want.pairs] == [cam.pair]
         for a, b in zip(got.pairs, want.pairs, strict=True):
             assert np.abs(a.offset_m - b.offset_m).max() < 1e-4, (k, a.offset_m, b.offset_m)
+
+
+def test_with_halved_crops_the_measurer_measures_within_half_a_millimetre(tmp_path):
+    """At 2560x1440 the markers (175-210 px) are tracked in halved crops: the same pairs, and
+    offsets within 0.5 mm of whole-frame detection (0.22 mm measured over 30 frames; the edge
+    corners agree to 0.005 px, and 0.005 px on a 175 px marker is 0.3 mm of depth at 10 m)."""
+    spec = SCENARIOS["c1-p5"]
+    cam = next(c for c in spec.layout.cameras if c.id == "stern-a1")
+    model = scaled_hd(2560, 1440)
+    renderer = build_renderer(spec.layout, cam, spec.motion(), model)
+    site = bundle_site(spec.layout, "test track", tmp_path / "site.toml")
+    camera, calibration = site.camera(cam.id), calibration_for(model, cam)
+    plain = CameraMeasurer(site, camera, calibration)
+    tracked = CameraMeasurer(site, camera, calibration, tracking=True)
+    for k in range(6):
+        gray = to_gray(renderer.render(k / 30.0))
+        want, got = plain.measure(gray, k / 30.0, k), tracked.measure(gray, k / 30.0, k)
+        assert tracked.tracker.stats.halved == tracked.tracker.stats.crops == 2 or k == 0
+        assert [p.pair for p in got.pairs] == [p.pair for p in want.pairs] == [cam.pair]
+        for a, b in zip(got.pairs, want.pairs, strict=True):
+            assert np.abs(a.offset_m - b.offset_m).max() < 5e-4, (k, a.offset_m, b.offset_m)

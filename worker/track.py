@@ -9,6 +9,14 @@ pixels around the marker as the full frame, so the corners are those of worker.d
 the whole frame (equal to 1e-4 px on the rendered tests). A crop that misses its marker is
 retried wider, in the same frame.
 
+Big markers (at least 2 x crop_module_px px a module: 16 px, a 130 px marker) are detected in
+their crop halved, once or more, as long as the smallest keeps crop_module_px px a module (the
+idea of ArUco3's multi-resolution detection, per crop); their corners are then taken to full
+resolution by cornerSubPix with the detector's window. They differ from the full frame's
+SUBPIX corners by up to 0.05 px (the full frame's refinement stops at its 0.1 px accuracy), the
+edge corners (worker.edges) by under 0.005 px. At 4K a marker's crop costs about 0.7 ms so,
+2.5x less than at full resolution. A miss is retried at full resolution.
+
 Markers that are not tracked (lost, new, ids the site does not know) are found by scan jobs, one
 every `scan_every_frames` frames, in a cycle: a downscaled pass over the whole frame (finds the
 markers at least `big_side_px` wide) and a grid of full-resolution tiles overlapping by more
@@ -29,7 +37,7 @@ Latency, in frames after a marker comes (back) into view:
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -38,6 +46,9 @@ import numpy as np
 from worker.detect import Detection, copy_params, to_gray
 
 Box = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive), full-frame px
+# A crop's edge quad within this many times the detector's grouping distance of a marker is
+# taken to group with it (its corners are not quite the crop's, the marker moves).
+EDGE_GROUP_SLACK = 1.25
 
 
 @dataclass(frozen=True)
@@ -47,8 +58,9 @@ class TrackConfig:
     # Crop margin around the predicted corners. The quiet zone (1/8 of a side) and the reach of
     # the threshold and refinement windows (12 px) would seem enough, but a crop edge close to
     # the plate closes the background around it into a quad candidate that can win the
-    # marker's group; with this much margin the crop found what the full frame found in every
-    # rendered test. A marker its crop misses is retried at wide_margin_sides.
+    # marker's group; with this much margin (and the crop's edge not taken for the image's
+    # where it could group with a marker, _edge_groups) the crop found what the full frame found
+    # in every rendered test. A marker its crop misses is retried at wide_margin_sides.
     margin_sides: float = 0.25
     margin_px: int = 24
     wide_margin_sides: float = 1.0  # retry crop (about 3 sides) when a marker is not in its crop
@@ -60,6 +72,14 @@ class TrackConfig:
     # but the whole set's pick flips between windows as a marker moves, by up to 0.17 px on
     # small board markers under drone shake (tests/test_track.py).
     verify_every_frames: int = 0
+    # A crop whose markers are big is detected halved (INTER_AREA, up to max_crop_halvings
+    # times) while its smallest marker keeps crop_module_px px per module; the corners are then
+    # taken to full resolution by cornerSubPix with the detector's own window, to
+    # subpix_eps_px. Thresholds and contours, the cost of a crop, shrink with its area. 0: every
+    # crop at full resolution. Only with SUBPIX corner refinement (the worker's detector).
+    crop_module_px: float = 8.0
+    max_crop_halvings: int = 3
+    subpix_eps_px: float = 0.01
     scan_width_px: int = 960  # width of the downscaled full-frame pass
     scan_min_side_px: float = 24.0  # smallest side (downscaled px) that pass is relied on for
     tile_grid: tuple[int, int] = (4, 4)  # columns, rows of the full-resolution scan tiles
@@ -96,6 +116,7 @@ class FrameStats:
     """What the last frame cost: crops run, scan jobs run and markers acquired."""
 
     crops: int = 0
+    halved: int = 0  # crops detected at reduced resolution
     retries: int = 0
     scans: list[str] = field(default_factory=list)
     acquired: list[int] = field(default_factory=list)
@@ -109,21 +130,33 @@ def _one_window(params: cv2.aruco.DetectorParameters, window_px: int):
     return out
 
 
+# The helpers below run many times a frame on four corners: plain floats cost less than numpy's
+# per-call overhead.
+
+
 def _centre(corners: np.ndarray) -> np.ndarray:
     return corners.mean(axis=0)
 
 
+def _centre_gap_px(a: np.ndarray, b: np.ndarray) -> float:
+    """Distance between the centres of two sets of four corners."""
+    (a0, a1, a2, a3), (b0, b1, b2, b3) = a.tolist(), b.tolist()
+    dx = (a0[0] + a1[0] + a2[0] + a3[0] - b0[0] - b1[0] - b2[0] - b3[0]) / 4
+    dy = (a0[1] + a1[1] + a2[1] + a3[1] - b0[1] - b1[1] - b2[1] - b3[1]) / 4
+    return math.hypot(dx, dy)
+
+
 def _side_px(corners: np.ndarray) -> float:
-    d = corners - corners[[3, 0, 1, 2]]
-    return float(np.sqrt((d * d).sum(axis=1).max()))
+    """The longest side."""
+    c = corners.tolist()
+    return max(math.dist(c[i], c[i - 1]) for i in range(4))
 
 
 def _same_marker(a: Detection, b: Detection) -> bool:
     """One physical marker seen twice (overlapping crops): same id, centres close."""
     if a.marker_id != b.marker_id:
         return False
-    gap = np.linalg.norm(_centre(a.corners_px) - _centre(b.corners_px))
-    return bool(gap < 0.25 * _side_px(a.corners_px))
+    return _centre_gap_px(a.corners_px, b.corners_px) < 0.25 * _side_px(a.corners_px)
 
 
 def _add_new(found: list[Detection], dets: list[Detection]) -> None:
@@ -190,6 +223,9 @@ class TrackingDetector:
         scan_window = self.config.scan_window_px or self.windows_px[len(self.windows_px) // 2]
         self._coarse = _one_window(p, scan_window)  # scans: corners are redone in a crop
         self._coarse.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+        self._module_count = self._dictionary.markerSize + 2 * p.markerBorderBits
+        self._subpix = p.cornerRefinementMethod == cv2.aruco.CORNER_REFINE_SUBPIX
+        self._border_px = p.minDistanceToBorder
         self._aruco = cv2.aruco.ArucoDetector(self._dictionary, copy_params(self._params))
         self.frame = -1
         self.tracks: list[_Track] = []
@@ -245,24 +281,113 @@ class TrackingDetector:
     # ------------------------------------------------------------ detection in a region
 
     def _detect_in(
-        self, gray: np.ndarray, box: Box, params: cv2.aruco.DetectorParameters
+        self,
+        gray: np.ndarray,
+        box: Box,
+        params: cv2.aruco.DetectorParameters,
+        halvings: int = 0,
+        near: Sequence[np.ndarray] = (),
     ) -> list[Detection]:
-        """detectMarkers on one crop, with the full frame's size limits, corners shifted back."""
+        """detectMarkers on one crop, with the full frame's size limits, corners shifted back.
+        Halved: the box must be fitted to it (_fit_box), and corners are refined in gray.
+        near: the corners of the markers looked for (see _edge_groups)."""
         x0, y0, x1, y1 = box
         crop = gray[y0:y1, x0:x1]
-        longest = max(x1 - x0, y1 - y0)
-        params.minMarkerPerimeterRate = self._min_perimeter_px / longest
-        params.maxMarkerPerimeterRate = self._max_perimeter_px / longest
+        for _ in range(halvings):
+            crop = cv2.resize(
+                crop, (crop.shape[1] // 2, crop.shape[0] // 2), interpolation=cv2.INTER_AREA
+            )
+        f = 1 << halvings
+        longest = max(crop.shape)
+        params.minMarkerPerimeterRate = self._min_perimeter_px / f / longest
+        params.maxMarkerPerimeterRate = self._max_perimeter_px / f / longest
+        refine = params.cornerRefinementMethod
+        if halvings:  # refined below, at full resolution
+            params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+        loose = any(self._edge_groups(box, c) for c in near)
+        if loose:  # the image edge's rule is applied below instead
+            params.minDistanceToBorder = 0
         self._aruco.setDetectorParameters(params)
+        params.cornerRefinementMethod, params.minDistanceToBorder = refine, self._border_px
         corners, ids, _ = self._aruco.detectMarkers(crop)
         if ids is None or len(corners) == 0:
             return []
-        shift = np.array([x0, y0], dtype=np.float64)
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-        return [
-            Detection(int(i), np.asarray(c, dtype=np.float64).reshape(4, 2) + shift)
-            for i, c in zip(ids, corners, strict=True)
-        ]
+        w, h = self._size or (0, 0)
+        lo, hi = self._border_px, (w - 1 - self._border_px, h - 1 - self._border_px)
+        out = []
+        for i, c in zip(ids, corners, strict=True):
+            xy = (np.asarray(c, dtype=np.float64).reshape(4, 2) + 0.5) * f - 0.5 + (x0, y0)
+            if loose and (xy.min() < lo or np.any(xy.max(axis=0) > hi)):
+                continue  # too near the image's edge, as the full frame would have it
+            if halvings and refine == cv2.aruco.CORNER_REFINE_SUBPIX:
+                xy = self._subpix_corners(gray, xy, params)
+            out.append(Detection(int(i), xy))
+        return out
+
+    def _edge_groups(self, box: Box, corners_px: np.ndarray) -> bool:
+        """Whether a quad along the crop's edge could fall in one group with a marker at these
+        corners. The detector groups candidates closer (RMS over the corners) than
+        minMarkerDistanceRate of the smaller one's perimeter and drops a group whose biggest is
+        near the image's edge, which in a crop is the crop's: the crop's edge can close the
+        background round a big marker into such a quad (a margin under 0.35 sides), and the
+        marker is then lost. Such a crop is detected without that rule (the image's edge is
+        kept to it); others keep it, and give the full frame's corners as before."""
+        x0, y0, x1, y1 = box
+        quad = ((x0, y0), (x1 - 1, y0), (x1 - 1, y1 - 1), (x0, y1 - 1))
+        c = corners_px.tolist()
+        perimeter = sum(math.dist(c[i], c[i - 1]) for i in range(4))
+        order = (c, c[::-1])  # either way round
+        mean_sq = min(
+            sum(math.dist(p[(i + k) % 4], quad[i]) ** 2 for i in range(4)) / 4
+            for p in order
+            for k in range(4)
+        )
+        limit = EDGE_GROUP_SLACK * self._params.minMarkerDistanceRate * perimeter
+        return mean_sq < limit * limit
+
+    def _subpix_corners(
+        self, gray: np.ndarray, corners_px: np.ndarray, params: cv2.aruco.DetectorParameters
+    ) -> np.ndarray:
+        """cornerSubPix at full resolution with the window the detector gives a marker of this
+        size (relativeCornerRefinmentWinSize modules, at most cornerRefinementWinSize)."""
+        module_px = float(
+            np.linalg.norm(corners_px - np.roll(corners_px, 1, axis=0), axis=1).mean()
+        )
+        module_px /= self._module_count
+        win = max(1, round(params.relativeCornerRefinmentWinSize * module_px))
+        win = min(win, params.cornerRefinementWinSize)
+        criteria = (
+            cv2.TERM_CRITERIA_MAX_ITER | cv2.TERM_CRITERIA_EPS,
+            max(params.cornerRefinementMaxIterations, 100),
+            min(params.cornerRefinementMinAccuracy, self.config.subpix_eps_px),
+        )
+        pts = corners_px.astype(np.float32).reshape(4, 1, 2)
+        cv2.cornerSubPix(gray, pts, (win, win), (-1, -1), criteria)
+        return pts.reshape(4, 2).astype(np.float64)
+
+    def _halvings(self, side_px: float) -> int:
+        """How often a crop for a marker this wide is halved (0: full resolution)."""
+        cfg = self.config
+        if not self._subpix or cfg.crop_module_px <= 0:
+            return 0
+        module_px, k = side_px / self._module_count, 0
+        while k < cfg.max_crop_halvings and module_px / 2 ** (k + 1) >= cfg.crop_module_px:
+            k += 1
+        return k
+
+    def _fit_box(self, box: Box, halvings: int) -> Box:
+        """The box grown (inside the image) to a multiple of 2**halvings px each way."""
+        f = 1 << halvings
+        w, h = self._size or (0, 0)
+        out = list(box)
+        for lo, hi, limit in ((0, 2, w), (1, 3, h)):
+            n = -(-(box[hi] - box[lo]) // f) * f
+            if n > limit:
+                n -= f
+            start = max(0, min(box[lo], limit - n))
+            out[lo], out[hi] = start, start + n
+        return (out[0], out[1], out[2], out[3])
 
     def _box(self, corners: np.ndarray, margin_px: float) -> Box:
         w, h = self._size or (0, 0)
@@ -306,7 +431,7 @@ class TrackingDetector:
         not there); a lost track in a wide crop around its last place, until it has been
         lost for keep_lost_frames."""
         cfg = self.config
-        predicted, boxes = [], []
+        predicted, boxes, halvings = [], [], []
         for t in self.tracks:
             moving = t.misses == 0 and t.last_frame == self.frame - 1
             p = t.corners_px + (t.velocity_px if moving else 0.0)
@@ -316,6 +441,7 @@ class TrackingDetector:
             if t.misses > 0:  # lost: looked for around its last place, widely
                 sides = cfg.wide_margin_sides
             boxes.append(self._box(p, self._margin_px(p, sides or cfg.margin_sides, speed)))
+            halvings.append(self._halvings(_side_px(t.corners_px)))
         found: list[Detection] = []
         seen: dict[int, Detection] = {}
         for box, members in merge_boxes(boxes):
@@ -324,10 +450,15 @@ class TrackingDetector:
             due = any(self._due(self.tracks[k]) for k in members)
             window = windows.pop() if len(windows) == 1 and not due else None
             params = self._params if window is None else self._single[window]
-            dets = self._whole(gray, self._detect_in(gray, box, params), box)
+            halved = min(halvings[k] for k in members)
+            if halved:
+                box = self._fit_box(box, halved)
+                self.stats.halved += 1
+            near = [predicted[k] for k in members]
+            dets = self._whole(gray, self._detect_in(gray, box, params, halved, near), box)
             self._assign(dets, members, predicted, seen)
             if window is None:
-                self._learn(gray, box, [k for k in members if k in seen], seen)
+                self._learn(gray, box, [k for k in members if k in seen], seen, halved, near)
             _add_new(found, dets)
         for k, t in enumerate(self.tracks):
             # Missed in its crop: moved further than predicted, hidden, or the crop's edge cut
@@ -339,11 +470,12 @@ class TrackingDetector:
                     break
                 self.stats.retries += 1
                 box = self._box(t.corners_px, self._margin_px(t.corners_px, sides))
-                dets = self._whole(gray, self._detect_in(gray, box, self._params), box)
+                near = [t.corners_px]
+                dets = self._whole(gray, self._detect_in(gray, box, self._params, 0, near), box)
                 self._assign(dets, [k], [t.corners_px] * len(self.tracks), seen)
                 if k in seen:
                     t.margin_sides, t.wide_until_frame = sides, self.frame + cfg.keep_wide_frames
-                    self._learn(gray, box, [k], seen)
+                    self._learn(gray, box, [k], seen, 0, near)
                 _add_new(found, dets)
         kept = []
         for k, t in enumerate(self.tracks):
@@ -368,7 +500,15 @@ class TrackingDetector:
         every = self.config.verify_every_frames
         return t.window_px is None or every <= 0 or self.frame - t.verified_frame >= every
 
-    def _learn(self, gray: np.ndarray, box: Box, members: list[int], seen) -> None:
+    def _learn(
+        self,
+        gray: np.ndarray,
+        box: Box,
+        members: list[int],
+        seen,
+        halvings: int,
+        near: Sequence[np.ndarray],
+    ) -> None:
         """Which single window gives each member's corners, as the full set just gave them
         (the full set takes one window's candidate per marker); None when none does."""
         if self.config.verify_every_frames <= 0:
@@ -379,7 +519,7 @@ class TrackingDetector:
             t.verified_frame, t.window_px = self.frame, None
             for w in sorted(self.windows_px, key=lambda w: (w != t.window_px, -w)):
                 if w not in by_window:
-                    by_window[w] = self._detect_in(gray, box, self._single[w])
+                    by_window[w] = self._detect_in(gray, box, self._single[w], halvings, near)
                 if any(
                     d.marker_id == exact.marker_id
                     and np.abs(d.corners_px - exact.corners_px).max() < 1e-3
@@ -409,7 +549,7 @@ class TrackingDetector:
             for d in dets:
                 if d.marker_id != t.marker_id or id(d) in claimed:
                     continue
-                gap = float(np.linalg.norm(_centre(d.corners_px) - _centre(predicted[k])))
+                gap = _centre_gap_px(d.corners_px, predicted[k])
                 if gap < best_gap:
                     best, best_gap = d, gap
             if best is not None and best_gap < max(_side_px(t.corners_px), 1.0):
@@ -434,9 +574,9 @@ class TrackingDetector:
         slack = 2.0 / scale  # corners from a pass at this scale are this rough
         for sides in (self.config.margin_sides, self.config.wide_margin_sides):
             box = self._box(coarse.corners_px, self._margin_px(coarse.corners_px, sides, slack))
-            for d in self._detect_in(gray, box, self._params):
+            for d in self._detect_in(gray, box, self._params, 0, [coarse.corners_px]):
                 if d.marker_id == coarse.marker_id and self._inside(d, box):
-                    gap = np.linalg.norm(_centre(d.corners_px) - _centre(coarse.corners_px))
+                    gap = _centre_gap_px(d.corners_px, coarse.corners_px)
                     if gap < 0.5 * _side_px(d.corners_px) + slack:
                         return d
         return None
