@@ -151,10 +151,10 @@ def environment() -> dict:
     }
 
 
-def format_environment(env: dict) -> str:
+def format_environment(env: dict, title: str = "topside accuracy benchmark") -> str:
     return "\n".join(
         [
-            "topside accuracy benchmark",
+            title,
             f"command:  {env['command']}",
             f"started:  {env['started']}",
             f"code:     git {env['git_commit'] or '?'}, "
