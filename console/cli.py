@@ -427,19 +427,24 @@ def _load_site(args: argparse.Namespace, check_files: bool = True):
 
 def cmd_hub(args: argparse.Namespace) -> int:
     from console.hub import run_hub
+    from worker.security import KeysError
 
     site = _load_site(args, check_files=False)  # the calibrations are the workers' business
-    return run_hub(
-        site,
-        args.db,
-        publish=args.publish,
-        connect=args.connect,
-        bind=args.bind,
-        new_session=args.new_session,
-        seconds=args.seconds,
-        latency_s=args.latency_ms / 1000.0,
-        control=None if args.control == "none" else (args.control or ""),
-    )
+    try:
+        return run_hub(
+            site,
+            args.db,
+            publish=args.publish,
+            connect=args.connect,
+            bind=args.bind,
+            new_session=args.new_session,
+            seconds=args.seconds,
+            latency_s=args.latency_ms / 1000.0,
+            control=None if args.control == "none" else (args.control or ""),
+            keys=args.keys,
+        )
+    except KeysError as exc:
+        raise UserError(f"{exc}; --keys DIR") from None
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
@@ -892,6 +897,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="at most how long to wait past a capture time for the other cameras' frames of "
         "it; an epoch every live camera is past goes at once (default 50; raise it for a "
         "drone's radio link)",
+    )
+    hub.add_argument(
+        "--keys",
+        type=Path,
+        metavar="DIR",
+        help="CURVE: accept only the worker keys listed in DIR/authorized/, encrypted "
+        "(topside keys makes DIR; default: plain, for workers on this box)",
     )
     hub.add_argument("--seconds", type=_positive, help="stop after this long (tests, demos)")
 

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import msgpack
 import zmq
+from zmq.utils.monitor import recv_monitor_message
 
 from console import rules
 from console.alarms import Alarm, AlarmBook, Transition
@@ -47,6 +48,11 @@ DEFAULT_PUBLISH = "tcp://127.0.0.1:5600"
 ALARMS_EVERY_S = 0.25
 DISK_EVERY_S = 5.0
 IDS_RECENT_S = 1.5  # an unknown or duplicate id seen this recently is still in view
+HANDSHAKE_FAILED = (
+    zmq.EVENT_HANDSHAKE_FAILED_AUTH
+    | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+    | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+)  # a peer the CURVE subscriber turned away
 MAX_REQUEST_BYTES = 4096
 LATENCY_S = 0.05  # wait at most this long past a capture time for the cameras of its epoch
 LIVE_S = 1.0  # a camera with measurements this recent is waited for; a silent one is not
@@ -100,6 +106,7 @@ class Hub:
         new_session: bool = False,
         latency_s: float = LATENCY_S,
         window_s: float = 1.0 / 30.0,
+        keys: str | os.PathLike | None = None,
     ):
         self.site = site
         self.store_path = db_path(store)
@@ -130,6 +137,15 @@ class Hub:
         self.sub.setsockopt(zmq.LINGER, 0)
         self.sub.setsockopt(zmq.RCVHWM, 100_000)
         self.sub.setsockopt(zmq.MAXMSGSIZE, protocol.MAX_MESSAGE_BYTES + 1024)
+        self.auth = None  # CURVE: only the listed worker keys get in (worker/security.py)
+        self.monitor = None  # the subscriber's failed handshakes: who was refused, and why
+        self.refused: dict[str, tuple[float, str]] = {}  # who -> (when last, why)
+        if keys is not None:
+            from worker.security import HubAuth
+
+            self.auth = HubAuth(self.ctx, Path(keys))
+            self.auth.secure(self.sub)
+            self.monitor = self.sub.get_monitor_socket(HANDSHAKE_FAILED)
         for kind in (b"meas.", b"health.", b"snap."):
             self.sub.setsockopt(zmq.SUBSCRIBE, kind)
         for ep in self.connect:
@@ -183,6 +199,8 @@ class Hub:
         poller.register(self.pub, zmq.POLLIN)
         if self.control is not None:
             poller.register(self.control, zmq.POLLIN)
+        if self.monitor is not None:
+            poller.register(self.monitor, zmq.POLLIN)
         notifier = notify.Notifier()
         notifier.ready(f"recording session {self.session_id}")
         every_s = notify.watchdog_interval_s()
@@ -197,6 +215,8 @@ class Hub:
                     self._subscriptions()
                 if self.control is not None and self.control in events:
                     self._control()
+                if self.monitor is not None and self.monitor in events:
+                    self._handshakes(time.time())
                 self.tick(time.time())
                 if time.monotonic() - last_watchdog > every_s:
                     last_watchdog = time.monotonic()
@@ -448,6 +468,7 @@ class Hub:
             age = None if seen is None else now - seen
             out += rules.cone_conditions(cone, state, age, tolerance.get(cone, 0.15), uptime)
         out += rules.system_conditions(self.store_error, self.recorder.dropped)
+        out += rules.security_conditions(self.refused, now)
         out += drone_conditions(self.drones, now)
         if now - self._last_disk_s > DISK_EVERY_S:
             self._last_disk_s = now
@@ -464,6 +485,37 @@ class Hub:
             lowest = min(s.clearance_m for s in fresh)
             out += rules.heading_conditions(heading, self.reach_m, self.min_tolerance_m, lowest)
         return out
+
+    def _handshakes(self, now: float) -> None:
+        """Failed CURVE handshakes on the subscriber: an unlisted key, or a worker without
+        --keys. An event when a peer first fails (again after a minute of quiet: a refused
+        peer is retried every moment), and the key-refused alarm while it goes on."""
+        keys = []
+        while self.auth is not None and self.auth.refused:
+            keys.append(self.auth.refused.popleft()[1])  # the keys ZAP turned away
+        cameras = {camera_endpoint(self.site, c): c.id for c in self.site.cameras}
+        while True:
+            try:
+                msg = recv_monitor_message(self.monitor, zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            endpoint = str(msg.get("endpoint", b"?"), "utf-8", "replace")
+            who = f"camera {cameras[endpoint]}" if endpoint in cameras else endpoint
+            if msg["event"] == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+                why = "its key is not listed" + (f" ({keys.pop(0)})" if keys else "")
+            elif msg["event"] == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL or (
+                msg.get("value") == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH
+            ):  # a plain peer hangs up on the CURVE greeting
+                why = "it broke off the handshake (a worker without --keys, or another hub's key)"
+            else:
+                why = f"the handshake failed (ZMTP error {msg.get('value', 0):#x})"
+            last = self.refused.get(who, (-math.inf, ""))[0]
+            if now - last > rules.REFUSED_SHOWN_S:
+                self.recorder.event(
+                    now, "security", "hub", f"refused {who} ({endpoint}): {why}",
+                    {"endpoint": endpoint, "event": msg["event"], "value": msg.get("value")},
+                )  # fmt: skip
+            self.refused[who] = (now, why)
 
     def _handover(self, h, now: float) -> None:
         item = {"pair": h.pair, "from": h.from_camera, "to": h.to_camera, "t_s": h.first_s,
@@ -547,6 +599,7 @@ class Hub:
             "started_s": self.started_s,
             **self.site_info,
             "control": self.control_endpoint,
+            "curve": None if self.auth is None else {"workers": self.auth.listed()},
             "drone_flight_min": self.flight_min,
             "drones": {c: t.body(now) for c, t in self.drones.items()},
             "handovers": list(self.recent_handovers),
@@ -589,6 +642,11 @@ class Hub:
         self.pub.close(0)
         if self.control is not None:
             self.control.close(0)
+        if self.monitor is not None:
+            self.sub.disable_monitor()
+            self.monitor.close(0)
+        if self.auth is not None:
+            self.auth.stop()
         self.db.conn.close()
 
 

@@ -19,6 +19,7 @@ SKEW_WARN_S = 0.2  # a camera host's clock this far from the hub's spoils the fu
 RESTART_SHOWN_S = 60.0  # a worker restart stays an alarm this long (then it is in the events)
 DISK_MIN_BYTES = 1 << 30  # under 1 GiB free, or under 5 % of the disk
 DISK_MIN_FRACTION = 0.05
+REFUSED_SHOWN_S = 60.0  # a refused worker key stays an alarm this long after its last try
 
 
 def camera_conditions(
@@ -266,5 +267,21 @@ def heading_conditions(
             f"heading {heading_deg:+.2f}° beyond ±{allowed_deg:.2f}°: the corner cones miss",
             "turn the topside (crane slew / DP heading) before lowering further", "topside",
             on_delay_s=0.5, off_delay_s=1.0,
+        )
+    ]  # fmt: skip
+
+
+def security_conditions(refused: dict[str, tuple[float, str]], now_s: float) -> list[Condition]:
+    """Peers the hub's CURVE subscriber refused (who -> (when last, why)), recently."""
+    recent = sorted(who for who, (t, _) in refused.items() if now_s - t <= REFUSED_SHOWN_S)
+    if not recent:
+        return []
+    first = f"{recent[0]}: {refused[recent[0]][1]}"
+    more = f" and {len(recent) - 1} more" if len(recent) > 1 else ""
+    return [
+        Condition(
+            "key-refused", HIGH, f"refused a worker: {first}{more}",
+            "something on the network tries to feed the hub: find it, or list its key "
+            "(topside keys) if it is ours", "hub", off_delay_s=0.0,
         )
     ]  # fmt: skip

@@ -3,6 +3,7 @@ without CURVE, is refused at the handshake; key files are private; `topside keys
 
 import socket
 import stat
+import subprocess
 import time
 
 import pytest
@@ -92,3 +93,73 @@ def test_a_missing_or_garbled_key_says_which_file(tmp_path):
     (tmp_path / "hub.key").write_text("garbage")
     with pytest.raises(KeysError, match=r"hub\.key: not a CURVE key file"):
         HubAuth(zmq.Context.instance(), tmp_path)
+
+
+def test_a_hub_with_keys_records_the_listed_worker_only_and_says_who_was_refused(tmp_path):
+    """Real processes: a hub with --keys and three workers on simulated cameras: one with its
+    listed key, one with a stranger's pair (knowing the hub's public key), one plain. Only the
+    first one's measurements land; the refusal is an event and an alarm."""
+    import sqlite_utils
+
+    from console.demo import write_live_site
+    from db.site import parse_site
+    from tests.test_live import TOPSIDE, stop, wait_rows
+
+    site_path = write_live_site("c2-p5", "thesis", 10.0, tmp_path)
+    cams = [c.id for c in parse_site(site_path).cameras][:3]
+    listed, stranger_cam, plain = cams
+    keys, stranger = tmp_path / "keys", tmp_path / "stranger"
+    assert topside("keys", "--out", keys, "--camera", listed).returncode == 0
+    make_keys(stranger, [stranger_cam])
+    (stranger / "hub.key").write_bytes((keys / "hub.key").read_bytes())
+    store = tmp_path / "store.sqlite"
+    publish = f"tcp://127.0.0.1:{free_port()}"
+    args = ["--site", str(site_path)]
+    procs = [
+        subprocess.Popen(
+            [*TOPSIDE, "hub", *args, "--db", str(store), "--publish", publish, "--keys", str(keys)]
+        ),
+        subprocess.Popen([*TOPSIDE, "worker", "--camera", listed, *args, "--keys", str(keys)]),
+        subprocess.Popen(
+            [*TOPSIDE, "worker", "--camera", stranger_cam, *args, "--keys", str(stranger)]
+        ),
+        subprocess.Popen([*TOPSIDE, "worker", "--camera", plain, *args]),
+    ]
+    try:
+        assert wait_rows(store, "pair_measurements", 20) >= 20
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            db = sqlite_utils.Database(store)
+            if db["alarm_log"].exists() and db["alarm_log"].count_where("alarm = 'key-refused'"):
+                break
+            time.sleep(0.3)
+        time.sleep(1.0)  # the others have had every chance
+    finally:
+        for p in procs:
+            stop(p) if p.poll() is None else None
+    db = sqlite_utils.Database(store)
+    by_camera = dict(db.execute("select camera, count(*) from pair_measurements group by 1"))
+    assert set(by_camera) == {listed}
+    heard = {r[0] for r in db.execute("select camera from health_samples")}
+    assert heard == {listed}  # not even a heartbeat of the others
+    refused = [t for (t,) in db.execute("select text from events where kind = 'security'")]
+    assert any(f"camera {stranger_cam}" in t and "key is not listed" in t for t in refused)
+    assert any(f"camera {plain}" in t and "without --keys" in t for t in refused), refused
+    assert len(refused) == 2, refused  # once each, though they are retried all the while
+    assert db["alarm_log"].count_where("alarm = 'key-refused' and what = 'raised'") == 1
+    assert db.execute("pragma integrity_check").fetchone()[0] == "ok"
+
+
+def test_a_worker_or_hub_with_a_missing_key_folder_says_so_in_one_line(tmp_path):
+    from console.demo import write_live_site
+    from db.site import parse_site
+
+    site_path = write_live_site("c2-p5", "thesis", 10.0, tmp_path)
+    cam = parse_site(site_path).cameras[0].id
+    r = topside("worker", "--camera", cam, "--site", site_path, "--keys", tmp_path / "nokeys")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert f"nokeys/{cam}.key_secret" in r.stderr or "nokeys/workers" in r.stderr
+    assert "topside keys" in r.stderr
+    r = topside("hub", "--site", site_path, "--db", tmp_path / "s.sqlite", "--keys", tmp_path)
+    assert r.returncode == 2 and "no folder of worker keys" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

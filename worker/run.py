@@ -32,6 +32,7 @@ from worker.health import STALL_S, Health, marker_side_px, one_line, source_stat
 from worker.measure import CORNERS, METHODS, CameraMeasurer
 from worker.notify import Notifier, watchdog_interval_s
 from worker.protocol import encode, pair_body
+from worker.security import KeysError, secure_worker
 from worker.snapshot import SNAPSHOT_S, annotate, snapshot_body
 from worker.sources import (
     RATES,
@@ -69,6 +70,7 @@ class WorkerConfig:
     method: str = "joint"
     corners: str = "edges"
     track: bool = False
+    keys: Path | None = None  # CURVE: this camera's secret key and the hub's public key
 
 
 def load_config(args: argparse.Namespace) -> WorkerConfig:
@@ -106,6 +108,7 @@ def load_config(args: argparse.Namespace) -> WorkerConfig:
         method=args.method,
         corners=args.corners,
         track=args.track,
+        keys=args.keys,
     )
 
 
@@ -292,6 +295,12 @@ class Worker:
         # XPUB is a PUB that also hears subscriptions: a file read fast waits for the first.
         sock = ctx.socket(zmq.XPUB)
         sock.setsockopt(zmq.LINGER, LINGER_MS)
+        if c.keys is not None:
+            try:
+                secure_worker(sock, c.keys, c.camera.id)
+            except KeysError as exc:
+                sock.close(0)
+                raise WorkerError(f"{exc}; --keys DIR") from None
         try:
             if c.connect:
                 sock.connect(c.endpoint)
@@ -530,6 +539,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "fast waits for the first subscriber, so none of the recording is lost",
     )
     parser.add_argument("--loop", action="store_true", help="start a video file over at its end")
+    parser.add_argument(
+        "--keys",
+        type=Path,
+        metavar="DIR",
+        help="CURVE: authenticate to the hub with DIR/CAMERA.key_secret and DIR/hub.key, "
+        "encrypted (from topside keys; for a worker on another host)",
+    )
     parser.add_argument("--method", choices=METHODS, default="joint", help="pose method")
     parser.add_argument("--corners", choices=CORNERS, default="edges", help="corner method")
     parser.add_argument(

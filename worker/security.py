@@ -20,6 +20,8 @@ Secrets are written 0600 in 0700 folders.
 from __future__ import annotations
 
 import os
+import time
+from collections import deque
 from pathlib import Path
 
 import zmq
@@ -86,7 +88,9 @@ def secure_worker(sock: zmq.Socket, keys: Path, camera: str) -> None:
 
 
 class HubAuth:
-    """The hub's side: its subscriber a CURVE server, the listed worker keys let in."""
+    """The hub's side: its subscriber a CURVE server; the worker keys listed in
+    KEYS/authorized/ are let in, and every key refused is remembered (`refused`, drained by the
+    hub into its events and alarms: a stranger on the network is worth knowing about)."""
 
     def __init__(self, ctx: zmq.Context, keys: Path):
         self.keys = Path(keys)
@@ -95,17 +99,33 @@ class HubAuth:
             raise KeysError(f"{self.authorized}: no folder of worker keys (`topside keys`)")
         _, self.secret = _load(self.keys / f"{HUB}.key_secret", True)
         self.public, _ = _load(self.keys / f"{HUB}.key", False)
+        self.names: dict[bytes, str] = {}  # z85 public key -> the worker it belongs to
+        for path in sorted(self.authorized.glob("*.key")):
+            public, _ = _load(path, False)
+            self.names[public] = path.stem
+        self.refused: deque[tuple[float, str]] = deque(maxlen=1000)  # (time, z85 key)
+        self.admitted: dict[str, float] = {}  # worker -> when it last got in
         self.auth = ThreadAuthenticator(ctx)
         self.auth.start()
-        self.auth.configure_curve(domain="*", location=str(self.authorized))
+        self.auth.configure_curve_callback(domain="*", credentials_provider=self)
+
+    def callback(self, domain: str, key: bytes) -> bool:
+        """ZAP's question, from the authenticator's thread: may this public key in?"""
+        name = self.names.get(key)
+        if name is None:
+            self.refused.append((time.time(), key.decode("ascii", "replace")))
+            return False
+        self.admitted[name] = time.time()
+        return True
 
     def secure(self, sock: zmq.Socket) -> None:
+        """Before the socket binds or connects."""
         sock.curve_secretkey = self.secret
         sock.curve_publickey = self.public
         sock.curve_server = True
 
     def listed(self) -> list[str]:
-        return sorted(p.stem for p in self.authorized.glob("*.key"))
+        return sorted(self.names.values())
 
     def stop(self) -> None:
         self.auth.stop()
