@@ -6,7 +6,8 @@ A live worker (worker/run.py) opens a LiveSource from the camera's site-file URI
 - `/dev/videoN`, `usb:N`: a V4L2 device (USB camera or HDMI capture), at the calibration's size;
 - `file:PATH` (relative to the site file): a video at its real rate, or `?rate=fast`;
 - `rtsp://`, `rtmp://`, `http(s)://`: a stream through FFmpeg;
-- `sim://SCENARIO?model=thesis&fps=30&seed=0`: the simulator, rendering live.
+- `sim://SCENARIO?model=thesis&fps=30&seed=0`: the simulator, rendering live (`&camera=ID`: the
+  scenario's camera ID, when the worker's own id is another, e.g. a second camera on one view).
 
 A LiveSource's read() blocks until the next frame and stamps it with time.time() at capture;
 it raises SourceError when the source is lost (the worker reopens it with back-off) and
@@ -115,7 +116,7 @@ _OPTIONS = {
     "device": (),
     "file": ("rate", "loop"),
     "stream": (),
-    "sim": ("model", "fps", "seed", "epoch"),
+    "sim": ("model", "fps", "seed", "epoch", "camera"),
 }
 
 
@@ -325,7 +326,7 @@ class SimSource:
         epoch_s: float,
     ):
         self.scenario = scenario
-        self.camera_id = camera_id
+        self.camera_id = options.get("camera", camera_id)  # the scenario's camera it renders
         self.options = options
         self.calib_size_px = calib_size_px
         self.epoch_s = epoch_s
