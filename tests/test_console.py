@@ -120,6 +120,32 @@ def test_console_on_a_live_hub_then_the_hub_dies_and_returns(bundle, tmp_path, s
             assert verify_export(folder)["ok"]
             assert f"to {folder}" in app.message and int(app.message.split()[1]) > 0
 
+            # The camera view: the selected camera's annotated snapshot, as the worker sent it.
+            await pilot.press("v")
+            await until(
+                pilot,
+                lambda: app.query_one("#camera-image").image is not None,
+                15,
+                "a snapshot in the camera view",
+            )
+            shown = app.query_one("#camera-image").image
+            sent = app.client.state.snapshot().snaps[app.camera].body
+            assert shown.size == (sent["width_px"], sent["height_px"])
+            caption = str(app.query_one("#camera-caption").content)
+            assert caption.startswith(f"{app.camera}  frame ") and "s old" in caption
+            first = app.camera
+            await pilot.press("n")  # the next camera's
+            await until(
+                pilot,
+                lambda: (
+                    str(app.query_one("#camera-caption").content).startswith(app.camera)
+                    and app.camera != first
+                ),
+                10,
+                "the next camera's snapshot",
+            )
+            await pilot.press("v")
+
             # The readiness check over the same hub: the bundle's calibrations carry no date.
             r = subprocess.run(
                 [sys.executable, "-m", "console.cli", "check", "--hub", publish, "--seconds", "2",
