@@ -157,10 +157,15 @@ def run_soak(scenario: str, model: str, fps: float, minutes: float, every_s: flo
     }
 
 
+WARMUP_S = 120.0  # the hub's caches fill first: the last value of every topic, the 30 s of
+# snapshots kept before an event, SQLite's page cache (70 -> 78 MB), then it stays flat
+
+
 def flat(samples: list[dict], key: str, name: str, window_s: float = 60.0) -> tuple:
-    """Mean of the first and of the last window_s (after the first sample), and the change."""
+    """Mean of the first minute after the warm-up and of the last minute, and the change."""
     ts = [s["t_s"] for s in samples]
-    first = [s[key][name] for s in samples if s["t_s"] <= ts[0] + window_s]
+    start = min(WARMUP_S, ts[-1] / 4)  # a short run keeps three quarters of itself
+    first = [s[key][name] for s in samples if start <= s["t_s"] <= start + window_s]
     last = [s[key][name] for s in samples if s["t_s"] >= ts[-1] - window_s]
     a, b = float(np.mean(first)), float(np.mean(last))
     return a, b, 100.0 * (b / a - 1.0) if a else float("nan")
@@ -170,6 +175,8 @@ def format_soak(r: dict) -> str:
     lines = [
         f"soak: {r['cameras']} cameras ({r['scenario']}, {r['model']}, configured "
         f"{r['fps']:g} fps) for {r['minutes']:.1f} min; integrity_check: {r['integrity']}",
+        f"memory and files: the minute after a {WARMUP_S / 60:.0f}-minute warm-up against "
+        "the last minute (every 10 s in the JSON)",
         f"{'process':<12} {'RSS first min':>14} {'last min':>9} {'change':>7} "
         f"{'fds first':>10} {'last':>5} {'max':>5}",
     ]
@@ -217,10 +224,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--every-s", type=float, default=10.0)
     p.add_argument("--out", type=Path)
-    p.add_argument("--json-file", type=Path)
+    p.add_argument("--json-file", type=Path, help="write every figure here")
+    p.add_argument("--reformat", type=Path, metavar="JSON", help="print a --json-file again")
     args = p.parse_args(argv)
-    r = run_soak(args.scenario, args.model, args.fps, args.minutes, args.every_s)
+    if args.reformat:
+        print(format_soak(json.loads(args.reformat.read_text())))
+        return 0
     env = environment()
+    r = run_soak(args.scenario, args.model, args.fps, args.minutes, args.every_s)
     text = format_environment(env, "topside soak") + "\n" + format_soak(r)
     print(text)
     out = args.out or Path(__file__).parent / "results" / f"soak-{env['git_commit'] or 'nogit'}.txt"
