@@ -722,11 +722,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo = add(
         "demo",
         cmd_demo,
-        "the live pipeline on this box: simulated cameras, hub and a live view",
+        "the live pipeline on this box: simulated cameras, hub and the operator's console",
         "The main job: writes a site whose cameras are the simulator's, starts the hub and one "
-        "worker process per camera, and shows the cones, cameras and session live until Ctrl-C "
-        "(or --seconds). Every process it started is stopped on the way out. --headless runs "
-        "without a terminal and prints a summary.",
+        "worker process per camera, and runs the operator's console on them (topside console: "
+        "the cones, clearance, camera health, alarms) until q or Ctrl-C (or --seconds). Every "
+        "process it started is stopped on the way out. --headless runs without a terminal and "
+        "prints a summary.",
     )
     demo.add_argument(
         "--scenario", default="c2-p8", help="scenario (default c2-p8: configuration 2, set-down)"
