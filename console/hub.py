@@ -469,6 +469,7 @@ class Hub:
             out += rules.cone_conditions(cone, state, age, tolerance.get(cone, 0.15), uptime)
         out += rules.system_conditions(self.store_error, self.recorder.dropped)
         out += rules.security_conditions(self.refused, now)
+        out += rules.handover_conditions(self.recent_handovers, now)
         out += drone_conditions(self.drones, now)
         if now - self._last_disk_s > DISK_EVERY_S:
             self._last_disk_s = now
@@ -519,7 +520,7 @@ class Hub:
 
     def _handover(self, h, now: float) -> None:
         item = {"pair": h.pair, "from": h.from_camera, "to": h.to_camera, "t_s": h.first_s,
-                "gap_s": h.gap_s}  # fmt: skip
+                "gap_s": h.gap_s, "received_s": now}  # fmt: skip
         self.recent_handovers.append(item)
         text = (
             f"pair {h.pair} handed over from {h.from_camera} to {h.to_camera}: gap {h.gap_s:.2f} s"

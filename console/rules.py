@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from console.alarms import HIGH, LOW, MEDIUM, Condition
+from console.alarms import HIGH, INFO, LOW, MEDIUM, Condition
 
 MIN_RATE_HZ = 10.0  # thesis Table 2.1: at least 10 Hz
 LOWER_WATCH_M = 1.0  # clearance under which a cone outside its tolerance means DO NOT LOWER
@@ -20,6 +20,7 @@ RESTART_SHOWN_S = 60.0  # a worker restart stays an alarm this long (then it is 
 DISK_MIN_BYTES = 1 << 30  # under 1 GiB free, or under 5 % of the disk
 DISK_MIN_FRACTION = 0.05
 REFUSED_SHOWN_S = 60.0  # a refused worker key stays an alarm this long after its last try
+HANDOVER_SHOWN_S = 60.0  # a drone hand-over and its gap stay an information alarm this long
 
 
 def camera_conditions(
@@ -285,3 +286,22 @@ def security_conditions(refused: dict[str, tuple[float, str]], now_s: float) -> 
             "(topside keys) if it is ours", "hub", off_delay_s=0.0,
         )
     ]  # fmt: skip
+
+
+def handover_conditions(handovers, now_s: float) -> list[Condition]:
+    """Drone relief: each pair handed from one camera to another in the last minute, with the
+    gap in its measurements (information: the station goes on being measured)."""
+    out = []
+    for h in handovers:
+        if now_s - float(h.get("received_s", -math.inf)) > HANDOVER_SHOWN_S:
+            continue
+        out.append(
+            Condition(
+                f"handover.{h['pair']}", INFO,
+                f"pair {h['pair']} handed over from {h['from']} to {h['to']}: "
+                f"gap {h['gap_s']:.2f} s",
+                "none: the relieving camera measures the station (its own calibration)",
+                h["to"], off_delay_s=0.0,
+            )
+        )  # fmt: skip
+    return out

@@ -6,6 +6,7 @@ import time
 
 import pytest
 
+from console.alarms import INFO
 from console.drones import DroneTimer, HandoverWatch, drone_conditions
 from console.hub import Hub
 from console.view import request
@@ -107,5 +108,9 @@ def test_the_hub_records_a_hand_over_between_two_cameras_of_one_pair(tmp_path):
         hub.handle(protocol.encode("meas", "cam2", body), t0 + 2.0)
         (h,) = hub.recent_handovers
         assert (h["from"], h["to"]) == ("cam1", "cam2") and h["gap_s"] == pytest.approx(1.7)
+        shown = {c.id: c for c in hub.conditions(t0 + 2.5)}
+        assert shown["handover.a1"].priority == INFO  # what the console's alarm list shows
+        assert shown["handover.a1"].text == "pair a1 handed over from cam1 to cam2: gap 1.70 s"
+        assert "handover.a1" not in {c.id for c in hub.conditions(t0 + 2.0 + 61.0)}
     finally:
         hub.close()
