@@ -35,7 +35,7 @@ from console import rules
 from console.alarms import Alarm, AlarmBook, Transition
 from console.cones import ConeState, ConeTracker, epochs
 from console.drones import DroneTimer, HandoverWatch, drone_conditions
-from db.record import Recorder, open_session, site_id_for
+from db.record import Recorder, last_recorded, open_session, site_id_for
 from db.site import Site, camera_endpoint
 from db.store import db_path, latest_calibration, open_store
 from worker import notify, protocol
@@ -153,6 +153,7 @@ class Hub:
         self.alarms = AlarmBook(record=self._alarm_transition)
         self.latest: dict[str, tuple[ConeState, float]] = {}  # cone -> (state, hub clock)
         self.store_error: str | None = None
+        self._store_failed_s = 0.0
         self.drones: dict[str, DroneTimer] = {}  # drone cameras on station
         self.flight_min = {c.id: c.flight_min for c in site.cameras if c.flight_min}
         watchers = [p for c in site.cameras for p in c.pairs]
@@ -169,10 +170,20 @@ class Hub:
         self._last_alarms_s = 0.0
         self._last_alarm_publish_s = 0.0
         now = time.time()
+        data = {"pid": os.getpid(), "store": str(self.store_path)}
+        if self.resumed:
+            last_s, clean = last_recorded(self.db, self.session_id)
+            if last_s is not None:
+                data |= {"last_row_s": last_s, "gap_s": now - last_s, "clean_stop": clean}
+                if not clean:
+                    self.recorder.event(
+                        now, "hub", "hub",
+                        f"hub had stopped without saying so (killed or crashed): nothing "
+                        f"recorded for {now - last_s:.1f} s, since its last row",
+                        data,
+                    )  # fmt: skip
         text = "hub resumed the session" if self.resumed else "hub started a new session"
-        self.recorder.event(
-            now, "hub", "hub", text, {"pid": os.getpid(), "store": str(self.store_path)}
-        )
+        self.recorder.event(now, "hub", "hub", text, data)
 
     # ------------------------------------------------------------ the loop
 
@@ -183,6 +194,7 @@ class Hub:
         poller.register(self.pub, zmq.POLLIN)
         if self.control is not None:
             poller.register(self.control, zmq.POLLIN)
+        self.recorder.start_writer(lambda: open_store(self.store_path).conn)
         notifier = notify.Notifier()
         notifier.ready(f"recording session {self.session_id}")
         every_s = notify.watchdog_interval_s()
@@ -355,14 +367,12 @@ class Hub:
                 age_s = now - view.last_heartbeat_s
                 lost = {**last, "state": "lost", "lost": True, "hub_age_s": age_s}
                 self._publish("health", name, lost)
-        if self.recorder.due():
-            result = self.recorder.flush()
-            self.store_error = result.error
-            if result.error:
-                self.stats.last_error = result.error
-                if now - self._last_error_log_s > ERROR_LOG_EVERY_S:
-                    self._last_error_log_s = now
-                    log.error("%s (%d rows kept in memory)", result.error, result.pending)
+        if self.recorder.writing:
+            results = self.recorder.results()
+        else:
+            results = [self.recorder.flush()] if self.recorder.due() else []
+        for result in results:
+            self._stored(result, now)
         if now - self._last_alarms_s >= ALARMS_EVERY_S:
             self._last_alarms_s = now
             self.alarms.evaluate(self.conditions(now), now)
@@ -426,6 +436,32 @@ class Hub:
         self.horizon_s = max(self.horizon_s, max(m.t_s for g in groups for m in g))
         self.stats.cone_states += len(out)
         return out
+
+    def _stored(self, result, now: float) -> None:
+        """A flush's outcome: the store-write alarm's condition, and an event when writing
+        fails and when it works again (landing once the store takes rows again), so the time
+        the store could not be written shows in the data."""
+        if result.error:
+            self.stats.last_error = result.error
+            if self.store_error is None:
+                self._store_failed_s = now
+                self.recorder.event(
+                    now, "store", "hub", f"{result.error}: rows kept in memory",
+                    {"pending": result.pending, "dropped": self.recorder.dropped},
+                )  # fmt: skip
+            if now - self._last_error_log_s > ERROR_LOG_EVERY_S:
+                self._last_error_log_s = now
+                log.error("%s (%d rows kept in memory)", result.error, result.pending)
+        elif self.store_error is not None:
+            failed_s = now - self._store_failed_s
+            self.recorder.event(
+                now, "store", "hub",
+                f"store written again after {failed_s:.1f} s: the rows kept meanwhile are "
+                f"recorded, {self.recorder.dropped} dropped in all",
+                {"failed_s": failed_s, "written": result.written, "dropped": self.recorder.dropped},
+            )  # fmt: skip
+            log.info("store written again after %.1f s", failed_s)
+        self.store_error = result.error
 
     # ------------------------------------------------------------ alarms
 
@@ -579,6 +615,7 @@ class Hub:
         )
 
     def close(self) -> None:
+        self.recorder.stop_writer()
         for _ in range(3):
             if not self.recorder.flush().error:
                 break

@@ -1,11 +1,12 @@
 """Recording a session into the store: batched writes, and nothing lost when a write fails.
 
 The hub hands every row to a `Recorder`; it writes them in one transaction per batch (a quarter
-of a second, or 2000 rows). When a write fails (disk full, the store locked by a long reader)
+of a second, or 2000 rows). When a write fails (disk full, the store locked by another writer)
 the batch stays in memory and is tried again at the next flush; the error is returned for the
 alarm, and only beyond MAX_PENDING rows (MAX_PENDING_SNAPSHOTS snapshots), the oldest raw rows
-are dropped, counted and said. Of the cameras' snapshots, a session keeps what
-SnapshotRetention says.
+are dropped, counted and said. The hub writes from a thread of its own (`start_writer`): a
+store that waits out its busy timeout on every try must not stop the tracking and the consoles'
+updates. Of the cameras' snapshots, a session keeps what SnapshotRetention says.
 """
 
 from __future__ import annotations
@@ -14,8 +15,10 @@ import json
 import math
 import socket
 import sqlite3
+import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import sqlite_utils
@@ -61,6 +64,22 @@ def open_session(db: sqlite_utils.Database, site_id: int, new: bool = False) -> 
         "software": software_version(),
     }
     return int(db["sessions"].insert(row).last_pk), False
+
+
+def last_recorded(db: sqlite_utils.Database, session_id: int) -> tuple[float | None, bool]:
+    """When the session's newest row was taken (capture or event time, the (session_id, t_s)
+    indexes), and whether the hub's last word was "hub stopped": (None, True) when empty."""
+    last = None
+    for table in ("pair_measurements", "health_samples", "events"):
+        row = db.execute(f"select max(t_s) from {table} where session_id = ?", [session_id])
+        t_s = row.fetchone()[0]
+        if t_s is not None and (last is None or t_s > last):
+            last = float(t_s)
+    row = db.execute(
+        "select text from events where session_id = ? and kind = 'hub' order by t_s desc limit 1",
+        [session_id],
+    ).fetchone()
+    return last, row is None or row[0] == "hub stopped"
 
 
 def end_session(db: sqlite_utils.Database, session_id: int) -> None:
@@ -147,9 +166,64 @@ class Recorder:
     written: int = 0
     dropped: int = 0
     retention: SnapshotRetention = field(default_factory=SnapshotRetention)
+    _rows_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _write_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _in_flight: int = 0
+    _results: deque = field(default_factory=deque, repr=False)  # the writer's, not yet taken
+    _writer: threading.Thread | None = field(default=None, repr=False)
+    _writer_conn: sqlite3.Connection | None = field(default=None, repr=False)
+    _stop: threading.Event = field(default_factory=threading.Event, repr=False)
 
     def _add(self, table: str, row: tuple) -> None:
-        self.pending[table].append(row)
+        with self._rows_lock:
+            self.pending[table].append(row)
+
+    # ------------------------------------------------------------ the writing thread
+
+    def start_writer(self, connect: Callable[[], sqlite3.Connection]) -> None:
+        """Flushes from a thread of its own every flush_s, on a connection connect() opens in
+        it; results() hands its flushes to the caller's loop. flush() may still be called (it
+        waits for a batch in flight, so rows land in the order they came)."""
+        ready = threading.Event()
+
+        def run() -> None:
+            self._writer_conn = connect()
+            ready.set()
+            try:
+                while not self._stop.wait(self.flush_s):
+                    try:
+                        result = self.flush()
+                    except Exception as exc:  # not the store's error: a row it cannot take
+                        result = FlushResult(error=f"store write failed: {exc!r}"[:500])
+                    if result.written or result.error:
+                        self._results.append(result)
+            finally:
+                self._writer_conn.close()
+                self._writer_conn = None
+
+        self._stop.clear()
+        self._writer = threading.Thread(target=run, name="store-writer", daemon=True)
+        self._writer.start()
+        ready.wait(10.0)
+
+    def stop_writer(self, timeout_s: float = 10.0) -> None:
+        """Stops the thread after the batch it is writing (if any); flush() then goes on."""
+        if self._writer is None:
+            return
+        self._stop.set()
+        self._writer.join(timeout_s)
+        self._writer = None
+
+    @property
+    def writing(self) -> bool:
+        return self._writer is not None and self._writer.is_alive()
+
+    def results(self) -> list[FlushResult]:
+        """The writer thread's flushes (that wrote or failed) since the last call."""
+        out = []
+        while self._results:
+            out.append(self._results.popleft())
+        return out
 
     def pair(self, m, seq: int, received_s: float) -> None:
         cov = json.dumps([round(float(x), 12) for x in m.cov_m2.reshape(9)])
@@ -209,7 +283,8 @@ class Recorder:
 
     @property
     def pending_rows(self) -> int:
-        return sum(len(v) for v in self.pending.values())
+        """Rows not yet in the store: waiting, and in a batch being written."""
+        return sum(len(v) for v in self.pending.values()) + self._in_flight
 
     def due(self) -> bool:
         return (
@@ -218,28 +293,38 @@ class Recorder:
         )
 
     def flush(self) -> FlushResult:
-        """Writes everything pending in one transaction; on failure keeps it for the next try."""
-        self.last_flush_s = time.monotonic()
-        n = self.pending_rows
-        if n == 0:
-            return FlushResult()
-        conn = self.db.conn
-        try:
-            with conn:  # one transaction: all of the batch or none of it
-                for table, rows in self.pending.items():
-                    if rows:
-                        cols = TABLES[table]
-                        marks = ", ".join("?" * len(cols))
-                        conn.executemany(
-                            f"insert into {table} ({', '.join(cols)}) values ({marks})", rows
-                        )
-        except sqlite3.Error as exc:
-            dropped = self._shed()
-            return FlushResult(0, self.pending_rows, f"store write failed: {exc}", dropped)
-        for rows in self.pending.values():
-            rows.clear()
-        self.written += n
-        return FlushResult(written=n)
+        """Writes everything pending in one transaction; on failure keeps it for the next try,
+        ahead of the rows that came meanwhile."""
+        with self._write_lock:
+            self.last_flush_s = time.monotonic()
+            with self._rows_lock:
+                batch, self.pending = self.pending, {t: [] for t in TABLES}
+                n = self._in_flight = sum(len(v) for v in batch.values())
+            if n == 0:
+                return FlushResult()
+            on_writer = threading.current_thread() is self._writer
+            conn = self._writer_conn if on_writer and self._writer_conn else self.db.conn
+            try:
+                with conn:  # one transaction: all of the batch or none of it
+                    for table, rows in batch.items():
+                        if rows:
+                            cols = TABLES[table]
+                            marks = ", ".join("?" * len(cols))
+                            conn.executemany(
+                                f"insert into {table} ({', '.join(cols)}) values ({marks})", rows
+                            )
+            except sqlite3.Error as exc:
+                with self._rows_lock:
+                    for table, rows in batch.items():
+                        rows.extend(self.pending[table])
+                    self.pending = batch
+                    self._in_flight = 0
+                    dropped = self._shed()
+                    left = self.pending_rows
+                return FlushResult(0, left, f"store write failed: {exc}", dropped)
+            self._in_flight = 0
+            self.written += n
+            return FlushResult(written=n)
 
     def _shed(self) -> int:
         """Beyond MAX_PENDING_SNAPSHOTS snapshots, the oldest go; beyond MAX_PENDING rows, the
