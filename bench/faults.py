@@ -1,0 +1,709 @@
+"""The fault matrix (issue 7) with real processes on this box: a hub recording a session of
+simulated workers (the half model, 960x540, at 30 fps), each fault injected at a random moment
+(seeded; the seed is printed) into the running session, then removed:
+
+  kill -9 worker        a worker killed, started again 2 s later (systemd's RestartSec)
+  kill -9 hub           the hub killed, started again 1 s later: it must resume the session
+  kill -9 console       `topside console` (the Textual app on a pseudo-terminal made here, as
+                        an SSH session gives it one) killed; recording must not notice
+  worker stalled        SIGSTOP, SIGCONT 4 s later
+  stream dies           a video file source (looping) truncated under the worker, restored 4 s
+                        later: the worker reopens it with its back-off
+  link cut              the TCP link between a worker and the hub (a proxy made here: the
+                        hub connects to the site's endpoint, the proxy forwards to the
+                        worker's) passes nothing for 4 s, then all again
+  disk full             the store's tmpfs filled to the last byte for 4 s, then freed
+  reader lock           a read transaction open on the store for 6 s (no checkpoint passes it)
+  writer lock           BEGIN IMMEDIATE held for 7 s, past the hub's 5 s busy timeout
+
+For each: survived (the hub up or resumed in the same session, rows recorded again, nothing
+committed lost, integrity_check ok), committed rows lost (counted before the fault against
+the same rows after), the measurements the workers sent that never landed (a witness
+subscribes to every worker directly and compares the rows it saw with pair_measurements),
+the time to recover (fault removed -> the camera's first fresh row recorded, or for the store
+faults the hub's event that the store is written again), and the largest gap in the
+capture times of the affected camera's rows (or of all rows) against the fault's length.
+The store is on a tmpfs mounted here (root); without one the disk-full row says why.
+
+`.venv/bin/python bench/faults.py` (about 4 minutes); writes bench/results/faults-<hash>.txt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import fcntl
+import itertools
+import os
+import pty
+import random
+import select
+import shutil
+import signal
+import socket
+import sqlite3
+import struct
+import subprocess
+import sys
+import tempfile
+import termios
+import threading
+import time
+from collections.abc import Callable
+from contextlib import closing
+from pathlib import Path
+
+import zmq
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from bench.pipeline import TOPSIDE, log  # noqa: E402
+from console.demo import Processes, free_port, write_live_site  # noqa: E402
+from db.site import parse_site, site_to_toml  # noqa: E402
+from worker import protocol  # noqa: E402
+
+RESULTS = ROOT / "bench" / "results"
+TABLES = ("pair_measurements", "cone_offsets", "health_samples", "events", "alarm_log")
+HUB_RESTART_S = 1.0  # systemd/topside-hub.service RestartSec
+WORKER_RESTART_S = 2.0  # systemd/topside-worker@.service RestartSec
+
+
+# ---------------------------------------------------------------- the link
+
+
+class LinkProxy:
+    """A TCP link on 127.0.0.1 between a connecting end (the hub) and a listening one (a
+    worker) that can be cut and restored. cut(): nothing passes either way (a cable pulled or
+    a radio link gone: the connections stay open, what is sent waits in the buffers, new
+    connections are taken but not carried); restore(): everything passes again. reset():
+    every connection closed at once, as a router that restarted would."""
+
+    def __init__(self, target_port: int, port: int = 0):
+        self.target = ("127.0.0.1", target_port)
+        self.listener = socket.socket()
+        self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.listener.bind(("127.0.0.1", port))
+        self.listener.listen(16)
+        self.port = self.listener.getsockname()[1]
+        self.endpoint = f"tcp://127.0.0.1:{self.port}"
+        self.passing = threading.Event()
+        self.passing.set()
+        self.links: list[tuple[socket.socket, socket.socket]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="link-proxy", daemon=True)
+        self._thread.start()
+
+    def cut(self) -> None:
+        self.passing.clear()
+
+    def restore(self) -> None:
+        self.passing.set()
+
+    def reset(self) -> None:
+        for a, b in list(self.links):
+            for s in (a, b):
+                with contextlib.suppress(OSError):
+                    s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                    s.close()
+        self.links.clear()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.reset()
+        self.listener.close()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            watched = [self.listener]
+            if self.passing.is_set():
+                watched += [s for pair in self.links for s in pair]
+            try:
+                readable, _, _ = select.select(watched, [], [], 0.05)
+            except (OSError, ValueError):
+                self.links = [p for p in self.links if p[0].fileno() >= 0 and p[1].fileno() >= 0]
+                continue
+            for s in readable:
+                if s is self.listener:
+                    self._accept()
+                    continue
+                pair = next((p for p in self.links if s in p), None)
+                if pair is None:
+                    continue
+                other = pair[1] if s is pair[0] else pair[0]
+                try:
+                    data = s.recv(65536)
+                    if data:
+                        other.sendall(data)
+                        continue
+                except OSError:
+                    pass
+                for x in pair:
+                    with contextlib.suppress(OSError):
+                        x.close()
+                self.links.remove(pair)
+
+    def _accept(self) -> None:
+        near, _ = self.listener.accept()
+        far = socket.socket()
+        try:
+            far.connect(self.target)
+        except OSError:
+            near.close()
+            far.close()
+            return
+        self.links.append((near, far))
+
+
+# ---------------------------------------------------------------- the store, read beside the hub
+
+
+def read_store(store: Path, sql: str, args=()) -> list[tuple]:
+    """One query on a read-only connection closed at once (a reader left open would hold
+    the WAL and be a fault of its own)."""
+    with closing(sqlite3.connect(f"file:{store}?mode=ro", uri=True, timeout=10.0)) as db:
+        return db.execute(sql, args).fetchall()
+
+
+def committed(store: Path) -> dict[str, tuple[int, int]]:
+    """Per table (its newest rowid, its rows): what is committed now."""
+    return {
+        t: tuple(read_store(store, f"select coalesce(max(rowid), 0), count(*) from {t}")[0])
+        for t in TABLES
+    }
+
+
+def committed_lost(store: Path, before: dict[str, tuple[int, int]]) -> int:
+    """Rows committed at `before` that are not there any more (rows are never deleted)."""
+    lost = 0
+    for t, (rowid, n) in before.items():
+        (now,) = read_store(store, f"select count(*) from {t} where rowid <= ?", [rowid])[0]
+        lost += n - now
+    return lost
+
+
+def integrity(store: Path) -> str:
+    return ", ".join(r[0] for r in read_store(store, "pragma integrity_check"))
+
+
+def max_gap_s(times: list[float]) -> float:
+    times = sorted(times)
+    return max((b - a for a, b in itertools.pairwise(times)), default=0.0)
+
+
+# ---------------------------------------------------------------- the witness
+
+
+class Witness:
+    """Subscribes to every worker directly (beside the hub) and keeps (camera, t_s, pair) of
+    every pair measurement sent: what the store should hold."""
+
+    def __init__(self, endpoints: dict[str, str]):
+        self.rows: dict[tuple[str, float, str], float] = {}  # -> arrival here
+        self._stop = threading.Event()
+        self._ctx = zmq.Context()
+        self._sub = self._ctx.socket(zmq.SUB)
+        self._sub.setsockopt(zmq.LINGER, 0)
+        self._sub.setsockopt(zmq.RCVHWM, 100_000)
+        self._sub.setsockopt(zmq.SUBSCRIBE, b"meas.")
+        for ep in endpoints.values():
+            self._sub.connect(ep)
+        self._thread = threading.Thread(target=self._run, name="witness", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            if not self._sub.poll(100):
+                continue
+            msg = protocol.decode(self._sub.recv_multipart())
+            now = time.time()
+            for m in protocol.measurements(msg):
+                self.rows[(m.camera, m.t_s, m.pair)] = now
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self._sub.close(0)
+        self._ctx.term()
+
+
+# ---------------------------------------------------------------- the session under test
+
+
+class Session:
+    """A hub and a worker per camera (of `cameras`, default all the scenario's) recording into
+    `store_dir`; drone-a behind a LinkProxy; with a `video`, stern-a reads it looping (a stream
+    that can die); the others are sim:// cameras on one scene clock at `model`. Logs and the
+    site in `log_dir`. The bench and tests/test_faults.py run their faults on it."""
+
+    PROXIED = "drone-a"
+    FILE_CAMERA = "stern-a"
+
+    def __init__(
+        self,
+        store_dir: Path,
+        log_dir: Path,
+        scenario: str,
+        fps: float,
+        video: Path | None = None,
+        *,
+        model: str = "half",
+        cameras: tuple[str, ...] | None = None,
+        console: bool = False,
+    ):
+        self.log_dir = log_dir
+        self.store = store_dir / "store.sqlite"
+        path = write_live_site(scenario, model, fps, log_dir)
+        site = parse_site(path)
+        self.worker_endpoint: dict[str, str] = {}
+        chosen = []
+        for cam in site.cameras:
+            self.worker_endpoint[cam.id] = cam.endpoint
+            if video is not None and cam.id == self.FILE_CAMERA:
+                cam = dataclasses.replace(cam, source=f"file:{video}?loop=1")
+            chosen.append(cam)
+        self.site_path = path
+        path.write_text(site_to_toml(dataclasses.replace(site, cameras=tuple(chosen))))
+        self.cameras = [c.id for c in chosen if cameras is None or c.id in cameras]
+        self.worker_endpoint = {c: self.worker_endpoint[c] for c in self.cameras}
+        self.proxy = None
+        if self.PROXIED in self.cameras:
+            proxy_port = int(self.worker_endpoint[self.PROXIED].rpartition(":")[2])
+            behind = free_port()
+            self.worker_endpoint[self.PROXIED] = f"tcp://127.0.0.1:{behind}"
+            self.proxy = LinkProxy(behind, proxy_port)  # the hub connects to the site's endpoint
+        self.publish = f"tcp://127.0.0.1:{free_port()}"
+        self.procs = Processes()
+        self.names: dict[str, str] = {}  # role -> its current process's name in procs
+        self.starts: dict[str, int] = {}
+        self.console: subprocess.Popen | None = None
+        self._console_fd: int | None = None
+        self.start_hub()
+        for cam in self.cameras:
+            self.start_worker(cam)
+        self.witness = Witness(self.worker_endpoint)
+        if console:
+            self.start_console()
+
+    def _start(self, role: str, args: list[str]) -> None:
+        k = self.starts.get(role, 0)
+        self.starts[role] = k + 1
+        name = role if k == 0 else f"{role}-{k + 1}"
+        self.procs.start(name, args, self.log_dir)
+        self.names[role] = name
+
+    def proc(self, role: str) -> subprocess.Popen:
+        return self.procs.procs[self.names[role]]
+
+    def start_hub(self) -> None:
+        args = ["hub", "--site", str(self.site_path), "--db", str(self.store)]
+        self._start("hub", [*args, "--publish", self.publish])
+
+    def start_worker(self, cam: str) -> None:
+        args = ["worker", "--camera", cam, "--site", str(self.site_path)]
+        self._start(cam, [*args, "--endpoint", self.worker_endpoint[cam]])
+
+    def start_console(self) -> None:
+        """`topside console` on a pseudo-terminal of 120x40 (what it draws is read and
+        thrown away, as a terminal would show it)."""
+        master, slave = pty.openpty()
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+        env = {**os.environ, "TERM": "xterm-256color"}
+        cmd = [*TOPSIDE, "console", "--hub", self.publish, "--export-dir", str(self.log_dir)]
+        self.console = subprocess.Popen(
+            cmd, stdin=slave, stdout=slave, stderr=slave, env=env, start_new_session=True
+        )
+        os.close(slave)
+        self._console_fd = master
+
+        def drain() -> None:
+            with contextlib.suppress(OSError):
+                while os.read(master, 65536):
+                    pass
+
+        threading.Thread(target=drain, daemon=True).start()
+
+    def kill(self, role: str) -> None:
+        p = self.proc(role)
+        p.kill()
+        p.wait(5)
+
+    def hub_alive(self) -> bool:
+        return self.proc("hub").poll() is None
+
+    def camera_rows(self, cam: str | None, after_s: float, by: str = "received_s") -> list:
+        where = "" if cam is None else "camera = ? and "
+        args = [] if cam is None else [cam]
+        sql = f"select t_s, received_s from pair_measurements where {where}{by} > ? order by {by}"
+        return read_store(self.store, sql, [*args, after_s])
+
+    def wait_for(self, test: Callable[[], object], timeout_s: float, step_s: float = 0.2):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                got = test()
+            except sqlite3.Error:
+                got = None
+            if got:
+                return got
+            time.sleep(step_s)
+        return None
+
+    def close(self) -> dict:
+        self.witness.close()
+        if self.console is not None and self.console.poll() is None:
+            self.console.kill()
+            self.console.wait(5)
+        if self._console_fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(self._console_fd)
+        codes = self.procs.stop()
+        if self.proxy is not None:
+            self.proxy.close()
+        return codes
+
+
+# ---------------------------------------------------------------- the faults
+
+
+@dataclasses.dataclass
+class Outcome:
+    fault: str
+    camera: str | None  # the camera it hits, None: all (the hub, the store)
+    fault_s: float  # when it was injected
+    removed_s: float  # when it was removed
+    recovered_s: float | None = None  # when recording was back (see the module's docstring)
+    committed_lost: int = 0
+    hub_up: bool = True
+    integrity: str = "?"
+    note: str = ""
+    window_end_s: float = 0.0
+    not_landed: int = 0
+    sent: int = 0
+    gap_s: float = 0.0
+    session_ids: list = dataclasses.field(default_factory=list)
+    events: list = dataclasses.field(default_factory=list)
+
+
+def first_fresh_row(s: Session, cam: str | None, after_s: float, timeout_s: float = 30.0):
+    """When the first row captured after `after_s` was received (the camera live again)."""
+    rows = s.wait_for(lambda: s.camera_rows(cam, after_s, by="t_s"), timeout_s)
+    return None if not rows else min(r[1] for r in rows)
+
+
+def store_written_again(s: Session, after_s: float, timeout_s: float = 30.0):
+    sql = "select t_s from events where kind = 'store' and text like 'store written again%' "
+    rows = s.wait_for(lambda: read_store(s.store, sql + "and t_s > ?", [after_s]), timeout_s)
+    return None if not rows else rows[0][0]
+
+
+def kill_worker(s: Session, rng: random.Random) -> Outcome:
+    cam = rng.choice([c for c in s.cameras if c not in (s.PROXIED, s.FILE_CAMERA)])
+    t0 = time.time()
+    s.kill(cam)
+    time.sleep(WORKER_RESTART_S)
+    t1 = time.time()
+    s.start_worker(cam)
+    return Outcome("kill -9 worker", cam, t0, t1, first_fresh_row(s, cam, t1))
+
+
+def kill_hub(s: Session, rng: random.Random) -> Outcome:
+    t0 = time.time()
+    s.kill("hub")
+    time.sleep(HUB_RESTART_S)
+    t1 = time.time()
+    s.start_hub()
+    return Outcome("kill -9 hub", None, t0, t1, first_fresh_row(s, None, t1))
+
+
+def kill_console(s: Session, rng: random.Random) -> Outcome:
+    if s.console is None or s.console.poll() is not None:
+        s.start_console()
+        time.sleep(3.0)
+    alive = s.console.poll() is None
+    t0 = time.time()
+    s.console.kill()
+    s.console.wait(5)
+    t1 = time.time()
+    s.start_console()
+    # A console joining gets the hub's last values at once: when would it show the cones?
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.connect(s.publish)
+    sub.setsockopt(zmq.SUBSCRIBE, b"cone.")
+    got = sub.poll(10_000)
+    t2 = time.time() if got else None
+    sub.close(0)
+    note = "" if alive else "the console had stopped before the kill"
+    return Outcome("kill -9 console", None, t0, t1, t2, note=note)
+
+
+def stall_worker(s: Session, rng: random.Random) -> Outcome:
+    cam = rng.choice([c for c in s.cameras if c not in (s.PROXIED, s.FILE_CAMERA)])
+    p = s.proc(cam)
+    t0 = time.time()
+    p.send_signal(signal.SIGSTOP)
+    time.sleep(4.0)
+    t1 = time.time()
+    p.send_signal(signal.SIGCONT)
+    return Outcome("worker stalled (SIGSTOP 4 s)", cam, t0, t1, first_fresh_row(s, cam, t1))
+
+
+def stream_dies(s: Session, rng: random.Random, video: Path) -> Outcome:
+    data = video.read_bytes()
+    t0 = time.time()
+    with open(video, "r+b") as fh:  # under the worker's open file: its stream ends
+        fh.truncate(0)
+    time.sleep(4.0)
+    tmp = video.with_name(".restore-" + video.name)
+    tmp.write_bytes(data)
+    t1 = time.time()
+    os.replace(tmp, video)
+    cam = s.FILE_CAMERA
+    return Outcome("stream dies (file cut 4 s)", cam, t0, t1, first_fresh_row(s, cam, t1))
+
+
+def link_cut(s: Session, rng: random.Random) -> Outcome:
+    t0 = time.time()
+    s.proxy.cut()
+    time.sleep(4.0)
+    t1 = time.time()
+    s.proxy.restore()
+    cam = s.PROXIED
+    return Outcome("link cut 4 s (proxy)", cam, t0, t1, first_fresh_row(s, cam, t1))
+
+
+def disk_full(s: Session, rng: random.Random, mounted: str | None) -> Outcome:
+    t0 = time.time()
+    if mounted is not None:
+        return Outcome("disk full 4 s", None, t0, t0, None, note=f"not run: {mounted}")
+    filler = s.store.parent / "filler"
+    with contextlib.suppress(OSError), open(filler, "wb") as fh:  # ENOSPC: full
+        while True:
+            fh.write(b"\0" * 65536)
+            fh.flush()
+    with contextlib.suppress(OSError), open(filler, "ab") as fh:  # the last bytes too
+        while True:
+            fh.write(b"\0" * 512)
+            fh.flush()
+    t0 = time.time()
+    time.sleep(4.0)
+    t1 = time.time()
+    filler.unlink()
+    return Outcome("disk full 4 s", None, t0, t1, store_written_again(s, t1))
+
+
+def reader_lock(s: Session, rng: random.Random) -> Outcome:
+    db = sqlite3.connect(s.store, isolation_level=None)
+    t0 = time.time()
+    db.execute("begin")
+    db.execute("select count(*) from pair_measurements").fetchone()
+    time.sleep(6.0)
+    t1 = time.time()
+    db.execute("rollback")
+    db.close()
+    wal = Path(f"{s.store}-wal")
+    note = f"WAL {wal.stat().st_size / 1e6:.1f} MB after" if wal.exists() else ""
+    return Outcome("store read-locked 6 s", None, t0, t1, first_fresh_row(s, None, t1), note=note)
+
+
+def writer_lock(s: Session, rng: random.Random) -> Outcome:
+    db = sqlite3.connect(s.store, isolation_level=None)
+    t0 = time.time()
+    db.execute("begin immediate")
+    time.sleep(7.0)
+    t1 = time.time()
+    db.execute("rollback")
+    db.close()
+    return Outcome("store write-locked 7 s", None, t0, t1, store_written_again(s, t1))
+
+
+# ---------------------------------------------------------------- the run
+
+
+def mount_tmpfs(folder: Path, size: str) -> str | None:
+    """None when a tmpfs of `size` is mounted on folder, else why not (one line)."""
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size},mode=0700", "tmpfs", str(folder)],
+        capture_output=True,
+        text=True,
+    )
+    return None if r.returncode == 0 else f"mount tmpfs failed: {r.stderr.strip() or r.returncode}"
+
+
+def render_video(scenario: str, camera: str, folder: Path, seconds: float) -> Path:
+    """The scenario's video of one camera at the half model, as a bundle renders it."""
+    from worker.sim.bundle import render_bundle
+
+    out = render_bundle(scenario, folder / "bundle", camera="half", duration_s=seconds)
+    return out / "videos" / f"{camera}.avi"
+
+
+def run(seed: int, scenario: str, fps: float, emit: Callable[[str], None]) -> list[Outcome]:
+    rng = random.Random(seed)
+    outcomes: list[Outcome] = []
+    with tempfile.TemporaryDirectory(prefix="topside-faults-") as tmp:
+        tmp_path = Path(tmp)
+        store_dir = tmp_path / "store"
+        store_dir.mkdir(mode=0o700)
+        mounted = mount_tmpfs(store_dir, "64m")
+        try:
+            log("[faults] rendering the file camera's video")
+            video = render_video(scenario, Session.FILE_CAMERA, tmp_path, 4.0)
+            video = Path(shutil.copy(video, tmp_path / "stream.avi"))
+            s = Session(store_dir, tmp_path, scenario, fps, video)
+            try:
+                s.start_console()
+                ok = s.wait_for(lambda: len(s.camera_rows(None, 0.0)) > 300, 60)
+                if not ok:
+                    raise RuntimeError(f"the session did not start: logs in {tmp_path}")
+                (first_session,) = read_store(s.store, "select id from sessions")[0]
+                faults = [
+                    kill_worker, kill_hub, kill_console, stall_worker,
+                    lambda s, r: stream_dies(s, r, video), link_cut,
+                    lambda s, r: disk_full(s, r, mounted), reader_lock, writer_lock,
+                ]  # fmt: skip
+                for fault in faults:
+                    time.sleep(rng.uniform(1.0, 4.0))  # a random moment
+                    before = committed(s.store)
+                    o = fault(s, rng)
+                    log(f"[faults] {o.fault}: recovered {o.recovered_s}")
+                    time.sleep(3.0)  # settle: the camera's next rows, the events
+                    o.window_end_s = time.time()
+                    o.committed_lost = committed_lost(s.store, before)
+                    o.hub_up = s.hub_alive()
+                    o.integrity = integrity(s.store)
+                    o.session_ids = [r[0] for r in read_store(s.store, "select id from sessions")]
+                    outcomes.append(o)
+                time.sleep(1.0)
+            finally:
+                codes = s.close()
+            emit(f"processes stopped: exit codes {codes}")
+            finish(s, outcomes, first_session)
+        finally:
+            if mounted is None:
+                subprocess.run(["umount", "-l", str(store_dir)], check=False)
+    return outcomes
+
+
+def finish(s: Session, outcomes: list[Outcome], first_session: int) -> None:
+    """After the hub's clean stop: what the witness saw sent and never landed, the gaps, the
+    events of each fault's window."""
+    stored = {
+        (c, t, p)
+        for c, t, p in read_store(s.store, "select camera, t_s, pair from pair_measurements")
+    }
+    events = read_store(s.store, "select t_s, kind, source, text from events order by t_s")
+    alarms = read_store(
+        s.store, "select t_s, alarm, what from alarm_log where what = 'raised' order by t_s"
+    )
+    for k, o in enumerate(outcomes):
+        start = o.fault_s - 1.0
+        end = outcomes[k + 1].fault_s - 1.0 if k + 1 < len(outcomes) else o.window_end_s
+        sent = [key for key in s.witness.rows if start <= key[1] < end]
+        if o.camera is not None:
+            sent = [key for key in sent if key[0] == o.camera]
+        o.sent = len(sent)
+        o.not_landed = sum(key not in stored for key in sent)
+        cams = [o.camera] if o.camera else s.cameras
+        times = [
+            r[0]
+            for r in read_store(
+                s.store,
+                "select t_s from pair_measurements where t_s between ? and ? and camera in "
+                f"({', '.join('?' * len(cams))})",
+                [o.fault_s - 1.0, o.window_end_s, *cams],
+            )
+        ]
+        o.gap_s = max_gap_s(times)
+        inside = [e for e in events if o.fault_s - 0.5 <= e[0] <= o.window_end_s]
+        o.events = [f"{kind}: {text}" for _, kind, _, text in inside if kind != "late"]
+        o.events += [
+            f"alarm raised: {a}" for t, a, _ in alarms if o.fault_s - 0.5 <= t <= o.window_end_s
+        ]
+        o.session_ids = sorted(set(o.session_ids))
+        if o.session_ids != [first_session]:
+            o.note = (o.note + f"; sessions {o.session_ids}").strip("; ")
+
+
+def survived(o: Outcome) -> bool:
+    return (
+        o.hub_up
+        and o.recovered_s is not None
+        and o.committed_lost == 0
+        and o.integrity == "ok"
+        and len(o.session_ids) == 1
+    )
+
+
+def report(outcomes: list[Outcome], emit: Callable[[str], None]) -> None:
+    head = (
+        f"{'fault':<30} {'survived':<9} {'committed lost':>14} {'not landed/sent':>16} "
+        f"{'recover s':>9} {'gap s / held s':>15}  integrity"
+    )
+    emit(head)
+    emit("-" * len(head))
+    for o in outcomes:
+        rec = "-" if o.recovered_s is None else f"{o.recovered_s - o.removed_s:.2f}"
+        held = o.removed_s - o.fault_s
+        emit(
+            f"{o.fault:<30} {'yes' if survived(o) else 'no':<9} {o.committed_lost:>14} "
+            f"{f'{o.not_landed}/{o.sent}':>16} {rec:>9} {f'{o.gap_s:.2f} / {held:.2f}':>15}  "
+            f"{o.integrity}" + (f"  ({o.note})" if o.note else "")
+        )
+    emit("")
+    emit("What each fault left in the store (events and alarms raised in its window):")
+    for o in outcomes:
+        emit(f"  {o.fault}" + (f" [{o.camera}]" if o.camera else ""))
+        seen = []
+        for e in o.events:
+            short = e if len(e) <= 140 else e[:137] + "..."
+            if short not in seen:
+                seen.append(short)
+        for e in seen[:12]:
+            emit(f"    {e}")
+        if len(seen) > 12:
+            emit(f"    ... and {len(seen) - 12} more")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seed", type=int, help="for the random moments (default: from the clock)")
+    p.add_argument("--scenario", default="c2-p8")
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--out", type=Path, help="results file (default bench/results/...)")
+    args = p.parse_args(argv)
+    seed = args.seed if args.seed is not None else int(time.time()) % 100_000
+    from bench.accuracy import environment, format_environment
+
+    env = environment()
+    lines: list[str] = []
+
+    def emit(text: str) -> None:
+        print(text, flush=True)
+        lines.append(text)
+
+    emit(format_environment(env, "topside fault matrix"))
+    emit(
+        f"seed {seed}; {args.scenario}, four workers at the half model (960x540) at "
+        f"{args.fps:g} fps: three sim://, one a looping video file; drone-a behind the proxy; "
+        "the console a real `topside console` on a pseudo-terminal"
+    )
+    t0 = time.time()
+    outcomes = run(seed, args.scenario, args.fps, emit)
+    emit("")
+    report(outcomes, emit)
+    emit(f"\n{sum(survived(o) for o in outcomes)} of {len(outcomes)} survived")
+    emit(f"({time.time() - t0:.0f} s)")
+    out = args.out or RESULTS / f"faults-{env['git_commit'] or 'unknown'}.txt"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines) + "\n")
+    log(f"written to {out}")
+    return 0 if all(survived(o) for o in outcomes) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
