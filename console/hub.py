@@ -224,7 +224,12 @@ class Hub:
                 frames = self.sub.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
                 return
-            self.handle(frames, time.time())
+            now = time.time()
+            try:
+                self.handle(frames, now)
+            except Exception as exc:  # a message the decoder let through must not stop the hub
+                self._decode_error(f"handling a message failed: {exc!r}"[:500], now)
+                log.exception("handling a message failed")
 
     def _subscriptions(self) -> None:
         """A console subscribed: send it the last value of every topic it asked for."""
@@ -321,6 +326,7 @@ class Hub:
         elif msg.kind == "health":
             view.last_heartbeat_s = received_s
             view.skews.append(received_s - float(body["t_s"]))
+            self._stream_state(msg.name, (view.health or {}).get("state"), body, received_s)
             view.health = body
             self.recorder.health(body, received_s)
             self._publish("health", msg.name, {**body, **self._seen_by_hub(view), "lost": False})
@@ -328,6 +334,19 @@ class Hub:
             self.recorder.snapshot(body, received_s)
             self.cache[frames[0]] = frames
             self.pub.send_multipart(frames)
+
+    def _stream_state(self, name: str, was: str | None, body: dict, now: float) -> None:
+        """A camera's source stalling, lost or ended, and live again, as its worker says: an
+        event each way, so a stream's outage shows in the data (the worker itself is up)."""
+        state = body["state"]
+        if was == "live" and state in ("stalled", "reconnecting", "failed", "ended"):
+            error = str(body.get("last_error") or "")[:200]
+            text = f"camera {name}: stream {state}" + (f": {error}" if error else "")
+            self.recorder.event(now, "camera", name, text, {"from": was, "to": state})
+        elif state == "live" and was in ("stalled", "reconnecting", "failed", "ended"):
+            self.recorder.event(
+                now, "camera", name, f"camera {name}: stream live again", {"from": was}
+            )
 
     @staticmethod
     def _seen_by_hub(view: CameraView) -> dict:
@@ -375,7 +394,15 @@ class Hub:
             self._stored(result, now)
         if now - self._last_alarms_s >= ALARMS_EVERY_S:
             self._last_alarms_s = now
-            self.alarms.evaluate(self.conditions(now), now)
+            try:
+                self.alarms.evaluate(self.conditions(now), now)
+            except Exception as exc:  # as a tracking error: counted, said, and the hub goes on
+                self.stats.tracking_errors += 1
+                self.stats.last_error = f"alarm rules failed: {exc!r}"[:500]
+                if now - self._last_error_log_s > ERROR_LOG_EVERY_S:
+                    self._last_error_log_s = now
+                    self.recorder.event(now, "hub", "hub", self.stats.last_error)
+                    log.exception("the alarm rules failed")
             if now - self._last_alarm_publish_s >= SESSION_EVERY_S:
                 self._last_alarm_publish_s = now
                 for alarm in self.alarms.alarms.values():

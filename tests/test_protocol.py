@@ -161,3 +161,88 @@ def test_a_snapshot_round_trips_with_its_jpeg_as_bytes():
 def test_bad_snapshots_are_named(body, words):
     with pytest.raises(ProtocolError, match=rf"snap\.cam1: {words}"):
         protocol.decode(protocol.encode("snap", "cam1", body))
+
+
+# ---------------------------------------------------------------- any multipart message
+
+SCALARS = st.one_of(
+    st.none(), st.booleans(), st.integers(-(2**63), 2**64 - 1), st.floats(),
+    st.text(max_size=12), st.binary(max_size=12),
+)  # fmt: skip
+VALUES = st.recursive(
+    SCALARS,
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+FIELDS = sorted(
+    {*protocol.MEAS_SCHEMA, *protocol.HEALTH_SCHEMA, *protocol.SNAP_SCHEMA,
+     *protocol.OPTIONAL["meas"], *protocol.OPTIONAL["health"]}
+)  # fmt: skip
+TOPICS = [protocol.topic(k, "cam1") for k in protocol.KINDS] + [b"meas.", b"x.cam1", b"\xff.cam1"]
+
+
+def well_formed(kind: str) -> dict:
+    """A body of the kind that decodes, to damage field by field."""
+    if kind == "meas":
+        return protocol.encode("meas", "cam1", meas_body())
+    if kind == "snap":
+        return protocol.encode("snap", "cam1", snap_body())
+    return protocol.encode(
+        "health", "cam1", {"camera": "cam1", "seq": 1, "t_s": 1.7e9, "state": "live", "fps": 30.0}
+    )
+
+
+@st.composite
+def multipart(draw) -> list[bytes]:
+    """Garbage frames, a real message with fields replaced by any msgpack value (the schema's
+    version too), cut short, with frames added or taken away, or grown beyond the limits."""
+    how = draw(st.sampled_from(["frames", "fields", "cut", "extra", "oversized"]))
+    if how == "frames":
+        return draw(st.lists(st.binary(max_size=64), max_size=5))
+    kind = draw(st.sampled_from(["meas", "health", "snap"]))
+    topic, payload = well_formed(kind)
+    body = msgpack.unpackb(payload)
+    if how == "fields":
+        body.update(draw(st.dictionaries(st.sampled_from([*FIELDS, "v"]), VALUES, max_size=4)))
+        if kind == "meas" and draw(st.booleans()):
+            pair = body["pairs"][0]
+            pair.update(draw(st.dictionaries(st.sampled_from(sorted(pair)), VALUES, max_size=3)))
+        return [draw(st.sampled_from([topic, *TOPICS])), msgpack.packb(body, use_bin_type=True)]
+    if how == "cut":
+        return [topic, payload[: draw(st.integers(0, len(payload)))]]
+    if how == "extra":
+        frames = [topic, payload, *draw(st.lists(st.binary(max_size=8), min_size=1, max_size=3))]
+        return frames if draw(st.booleans()) else frames[draw(st.integers(0, 1)) :][:1]
+    return [topic, payload + b"\x00" * (protocol.MAX_MESSAGE_BYTES + 1 - len(payload))]
+
+
+@settings(max_examples=600, deadline=None)
+@given(frames=multipart())
+def test_any_multipart_message_decodes_or_raises_one_protocol_error_of_one_line(frames):
+    """Whatever comes: a ProtocolError with one line, or a message whose every field the hub
+    reads is of its kind (the hub died on a list of strings as unknown_ids, and every tick
+    after a heartbeat with lists in markers_seen)."""
+    try:
+        msg = protocol.decode(frames)
+    except ProtocolError as exc:
+        assert "\n" not in str(exc) and 0 < len(str(exc)) < 300
+        return
+    if msg.kind == "meas":
+        protocol.measurements(msg)
+        for key in ("unknown_ids", "foreign_ids", "duplicate_ids"):
+            assert all(isinstance(int(i), int) for i in msg.body.get(key) or [])
+    if msg.kind == "health":
+        assert msg.body["state"] in protocol.HEALTH_STATES
+        set(msg.body.get("markers_seen") or [])  # hashable ids, as the rules take them
+
+
+@settings(max_examples=200, deadline=None)
+@given(version=VALUES.filter(lambda v: not (type(v) is int and v == protocol.SCHEMA_VERSION)))
+def test_any_other_schema_version_is_refused_by_name(version):
+    """True and 1.0 too: they are == 1 in Python, and were taken for version 1."""
+    topic, payload = protocol.encode("meas", "cam1", meas_body())
+    body = {**msgpack.unpackb(payload), "v": version}
+    with pytest.raises(ProtocolError, match=r"^meas\.cam1: schema version .*, this build reads 1$"):
+        protocol.decode([topic, msgpack.packb(body, use_bin_type=True)])

@@ -27,6 +27,7 @@ JPEG_SOI = b"\xff\xd8"  # every JPEG starts with the start-of-image marker
 
 KINDS = ("meas", "health", "snap", "cone", "alarm", "event", "session")
 SOURCE_STATES = ("opening", "live", "stalled", "reconnecting", "failed", "ended")
+HEALTH_STATES = (*SOURCE_STATES, "lost")  # lost: the hub's word for a camera gone silent
 
 
 class ProtocolError(ValueError):
@@ -90,13 +91,18 @@ def decode(frames: list[bytes]) -> Message:
     if not isinstance(body, dict):
         raise ProtocolError(f"{kind}.{name}: body is a {type(body).__name__}, not a map")
     v = body.get("v")
-    if v != SCHEMA_VERSION:
+    if type(v) is not int or v != SCHEMA_VERSION:  # True and 1.0 are == 1 too
         raise ProtocolError(
-            f"{kind}.{name}: schema version {v!r}, this build reads {SCHEMA_VERSION}"
+            f"{kind}.{name}: schema version {repr(v)[:40]}, this build reads {SCHEMA_VERSION}"
         )
     schema = SCHEMAS.get(kind)
     if schema is not None:
         _check(body, schema, f"{kind}.{name}")
+        _optional(body, OPTIONAL.get(kind, {}), f"{kind}.{name}")
+        if kind == "health" and body["state"] not in HEALTH_STATES:
+            raise ProtocolError(
+                f"{kind}.{name}: field state is {body['state'][:40]!r} ({', '.join(HEALTH_STATES)})"
+            )
         if kind == "meas":
             if len(body["pairs"]) > MAX_ITEMS:
                 raise ProtocolError(f"{kind}.{name}: {len(body['pairs'])} pairs")
@@ -104,6 +110,7 @@ def decode(frames: list[bytes]) -> Message:
                 if not isinstance(p, dict):
                     raise ProtocolError(f"{kind}.{name}: pairs[{i}] is not a map")
                 _check(p, PAIR_SCHEMA, f"{kind}.{name}: pairs[{i}]")
+                _optional(p, PAIR_OPTIONAL, f"{kind}.{name}: pairs[{i}]")
                 _vector(p, "offset_m", 3, f"{kind}.{name}: pairs[{i}]")
                 _vector(p, "cov_m2", 9, f"{kind}.{name}: pairs[{i}]")
                 _offset_and_covariance(p, f"{kind}.{name}: pairs[{i}]")
@@ -134,6 +141,62 @@ SNAP_SCHEMA = {
     "jpeg": bytes,
 }
 SCHEMAS = {"meas": MEAS_SCHEMA, "health": HEALTH_SCHEMA, "snap": SNAP_SCHEMA}
+
+# Fields a body may leave out (or send as nil) but that the hub and its rules use when there:
+# the kind of value each must be. A field not named here is carried, never looked into.
+MAX_MARKER_ID = 1 << 20  # far above any ArUco dictionary's size
+IDS, STR, NUM, INT, SIZE, PX_MAP, VEC3 = "ids", "str", "num", "int", "size", "px", "vec3"
+OPTIONAL = {
+    "meas": {"unknown_ids": IDS, "foreign_ids": IDS, "duplicate_ids": IDS},
+    "health": {
+        "source": STR, "proc_ms_p50": NUM, "proc_ms_p99": NUM, "frames": INT, "dropped": INT,
+        "bad_frames": INT, "reconnects": INT, "snapshots": INT, "snap_ms": NUM,
+        "markers_seen": IDS, "markers_expected": IDS, "marker_px": PX_MAP, "reproj_px": NUM,
+        "last_error": STR, "last_frame_s": NUM, "frame_size": SIZE, "calib_size": SIZE,
+        "host": STR, "pid": INT, "started_s": NUM, "version": STR,
+    },
+}  # fmt: skip
+PAIR_OPTIONAL = {"local_m": VEC3, "solution": STR, "method": STR}
+
+
+def _number(x) -> bool:
+    return isinstance(x, NUMBER) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _optional(body: dict, fields: dict, where: str) -> None:
+    for key, kind in fields.items():
+        value = body.get(key)
+        if value is None:
+            continue
+        if kind == IDS:
+            ok = (
+                isinstance(value, list)
+                and len(value) <= MAX_ITEMS
+                and all(isinstance(i, int) and not isinstance(i, bool) for i in value)
+                and all(0 <= i < MAX_MARKER_ID for i in value)
+            )
+            what = f"at most {MAX_ITEMS} marker ids (0 to {MAX_MARKER_ID - 1})"
+        elif kind == STR:
+            ok, what = isinstance(value, str), "a string"
+        elif kind == NUM:
+            ok, what = _number(value), "a finite number"
+        elif kind == INT:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+            ok = ok and -MAX_INT - 1 <= value <= MAX_INT
+            what = "a 64-bit integer"
+        elif kind == SIZE:
+            ok = isinstance(value, list) and len(value) == 2
+            ok = ok and all(isinstance(v, int) and 0 <= v <= 1 << 16 for v in value)
+            what = "[width, height] in px"
+        elif kind == PX_MAP:
+            ok = isinstance(value, dict) and len(value) <= MAX_ITEMS
+            ok = ok and all(k.isdigit() and _number(v) for k, v in value.items())
+            what = "a map of marker id to px"
+        else:
+            ok = isinstance(value, list) and len(value) == 3 and all(map(_number, value))
+            what = "3 finite numbers"
+        if not ok:
+            raise ProtocolError(f"{where}: field {key} must be {what}")
 
 
 def _check(body: dict, schema: dict, where: str) -> None:
