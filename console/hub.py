@@ -30,6 +30,7 @@ from pathlib import Path
 
 import msgpack
 import zmq
+from zmq.utils.monitor import recv_monitor_message
 
 from console import rules
 from console.alarms import Alarm, AlarmBook, Transition
@@ -84,6 +85,7 @@ class HubStats:
     late: int = 0
     cone_states: int = 0
     tracking_errors: int = 0
+    relinks: int = 0  # links to workers connected again after they closed
     last_error: str | None = None
 
 
@@ -132,6 +134,7 @@ class Hub:
         self.sub.setsockopt(zmq.MAXMSGSIZE, protocol.MAX_MESSAGE_BYTES + 1024)
         for kind in (b"meas.", b"health.", b"snap."):
             self.sub.setsockopt(zmq.SUBSCRIBE, kind)
+        self.links = self.sub.get_monitor_socket(zmq.EVENT_DISCONNECTED)
         for ep in self.connect:
             self.sub.connect(ep)
         for ep in self.bind:
@@ -192,6 +195,7 @@ class Hub:
         poller = zmq.Poller()
         poller.register(self.sub, zmq.POLLIN)
         poller.register(self.pub, zmq.POLLIN)
+        poller.register(self.links, zmq.POLLIN)
         if self.control is not None:
             poller.register(self.control, zmq.POLLIN)
         self.recorder.start_writer(lambda: open_store(self.store_path).conn)
@@ -207,6 +211,8 @@ class Hub:
                     self._drain_sub()
                 if self.pub in events:
                     self._subscriptions()
+                if self.links in events:
+                    self._relink()
                 if self.control is not None and self.control in events:
                     self._control()
                 self.tick(time.time())
@@ -230,6 +236,22 @@ class Hub:
             except Exception as exc:  # a message the decoder let through must not stop the hub
                 self._decode_error(f"handling a message failed: {exc!r}"[:500], now)
                 log.exception("handling a message failed")
+
+    def _relink(self) -> None:
+        """A worker's link closed. ZeroMQ connects again by itself after a network error, but
+        not after a protocol error (a message over MAXMSGSIZE): that camera would be gone
+        until the hub restarted. So every link to a worker that closes is connected anew."""
+        while True:
+            try:
+                event = recv_monitor_message(self.links, zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            endpoint = event["endpoint"].decode("utf-8", "replace")
+            if event["event"] == zmq.EVENT_DISCONNECTED and endpoint in self.connect:
+                self.sub.disconnect(endpoint)
+                self.sub.connect(endpoint)
+                self.stats.relinks += 1
+                log.info("the link to %s closed: connecting again", endpoint)
 
     def _subscriptions(self) -> None:
         """A console subscribed: send it the last value of every topic it asked for."""
@@ -624,6 +646,7 @@ class Hub:
             "decode_errors": self.stats.decode_errors,
             "late": self.stats.late,
             "tracking_errors": self.stats.tracking_errors,
+            "relinks": self.stats.relinks,
             "last_error": self.stats.last_error,
             "lost_messages": {k: v.lost_messages for k, v in self.cameras.items()},
         }
@@ -649,6 +672,8 @@ class Hub:
             time.sleep(0.2)
         self.recorder.event(time.time(), "hub", "hub", "hub stopped")
         self.recorder.flush()
+        self.sub.disable_monitor()
+        self.links.close(0)
         self.sub.close(0)
         self.pub.close(0)
         if self.control is not None:

@@ -206,6 +206,68 @@ def test_measurements_are_tracked_recorded_and_garbage_survived(setup):
     assert sqlite_utils.Database(store).execute("pragma integrity_check").fetchone()[0] == "ok"
 
 
+def test_fuzzed_messages_and_an_oversized_one_leave_the_hub_recording(setup):
+    """Through real sockets: messages of every damage tests/test_protocol.py fuzzes the decoder
+    with (of these, the ids and heartbeat fields made the hub process die before the decoder
+    checked them), and one beyond ZMQ_MAXMSGSIZE, which ZeroMQ drops with its connection and,
+    a protocol error, never connects again: that camera was gone until the hub restarted; now
+    the hub connects it anew. Every good measurement sent beside the garbage is recorded."""
+    from hypothesis import HealthCheck, given, settings
+
+    from tests.test_protocol import multipart
+
+    site, store, pubs, publish = setup
+    hub = start(site, store, publish)
+    garbage: list[list[bytes]] = []
+
+    @settings(max_examples=150, deadline=None, database=None, derandomize=True,
+              suppress_health_check=list(HealthCheck))  # fmt: skip
+    @given(frames=multipart())
+    def collect(frames):
+        if frames:  # ZeroMQ sends no message of no frames
+            garbage.append([frames[0].replace(b"cam1", b"cam2", 1), *frames[1:]])
+
+    collect()
+    garbage += [  # what made the hub process die before the decoder checked these fields
+        [b"meas.cam2", msgpack.packb({"v": 1, "camera": "cam2", "seq": 1, "frame": 1,
+                                      "t_s": 1.0, "pairs": [], "unknown_ids": ["x"]})],
+        [b"health.cam2", msgpack.packb({"v": 1, "camera": "cam2", "seq": 1, "t_s": 1.0,
+                                        "state": "live", "fps": 1.0, "markers_seen": [[1]]})],
+    ]  # fmt: skip
+    t0 = time.time()
+    for k, frames in enumerate(garbage):
+        pubs["cam1"].send_multipart(meas("cam1", k, t0 + k / 100, (0.1, -0.2, 1.5)))
+        pubs["cam2"].send_multipart(frames)
+        time.sleep(0.002)
+    big = [b"snap.cam2", b"\x00" * (protocol.MAX_MESSAGE_BYTES + 4096)]
+    pubs["cam2"].send_multipart(big)  # the hub's socket drops it and the connection
+    n = len(garbage)
+    for k in range(n, n + 300):  # cam2's link is back within these 3 s
+        pubs["cam1"].send_multipart(meas("cam1", k, t0 + k / 100, (0.1, -0.2, 1.5)))
+        pubs["cam2"].send_multipart(meas("cam2", k, t0 + k / 100, (0.1, -0.2, 1.5)))
+        time.sleep(0.01)
+    time.sleep(1.0)
+    assert hub.poll() is None, hub.stderr.read()
+    session = subscriber(publish, b"session.")
+    body = protocol.decode(session.recv_multipart()).body
+    session.close(0)
+    stop(hub)
+    pairs = rows(store, "pair_measurements")
+    cam1 = {p["seq"] for p in pairs if p["camera"] == "cam1"}
+    assert cam1 == set(range(n + 300))  # not one lost beside the garbage
+    cam2 = sorted(p["seq"] for p in pairs if p["camera"] == "cam2" and p["seq"] >= n)
+    assert cam2 and cam2[-1] == n + 299  # recording cam2 again after the oversized message
+    refused = 0  # of those the hub subscribes to
+    for frames in garbage:
+        try:
+            protocol.decode(frames)
+        except protocol.ProtocolError:
+            refused += frames[0].startswith((b"meas.", b"health.", b"snap."))
+    assert body["decode_errors"] >= refused > n / 3  # each counted, none fatal
+    assert body["tracking_errors"] == 0 and body["received"] >= 2 * n
+    assert body["relinks"] >= 1
+
+
 def test_a_late_console_gets_the_current_state_at_once_and_the_session_resumes(setup):
     site, store, pubs, publish = setup
     hub = start(site, store, publish)
