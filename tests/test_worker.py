@@ -263,6 +263,53 @@ def test_missing_garbage_and_wrong_size_files_do_not_kill_it(bundle, tmp_path):
         notify.close()
 
 
+def test_a_video_damaged_in_the_middle_is_measured_to_its_end(bundle, tmp_path):
+    """A video written with OpenCV, 4 kB in its middle overwritten with random bytes, so that
+    one frame cannot be decoded: the worker reports that frame (bad_frames, last_error) and
+    measures the rest to the end of the file. It took the failed read for the file's end and
+    lost the frames after it."""
+    cap = cv2.VideoCapture(str(bundle / "videos" / f"{CAMERA}.avi"))
+    frames = []
+    while (got := cap.read())[0]:
+        frames.append(got[1])
+    cap.release()
+    video = tmp_path / "damaged.avi"
+    h, w = frames[0].shape[:2]
+    fourcc = cv2.VideoWriter_fourcc(*"MJPG")
+    writer = cv2.VideoWriter(str(video), cv2.CAP_OPENCV_MJPEG, fourcc, 30.0, (w, h))
+    for f in frames:
+        writer.write(f)
+    writer.release()
+    data = bytearray(video.read_bytes())
+    at = int(len(data) * 0.45)
+    data[at : at + 4000] = np.random.default_rng(7).bytes(4000)
+    video.write_bytes(bytes(data))
+    cap = cv2.VideoCapture(str(video))
+    undecodable = [k for k in range(len(frames)) if not cap.read()[0]]
+    cap.release()
+    assert len(undecodable) == 1 and 0 < undecodable[0] < len(frames) - 1, undecodable
+    (bad,) = undecodable
+
+    site, endpoint = worker_site(bundle, tmp_path, source=f"file:{video}")
+    sub = Subscriber(endpoint)
+    proc = start_worker(site, "--rate", "fast")
+    try:
+        sub.until(lambda: any(m.body["state"] == "ended" for m in sub.health()[2:]), 30, proc)
+        meas = [m.body for m in sub.meas()]
+        assert [b["frame"] for b in meas] == [k for k in range(len(frames)) if k != bad]
+        assert all(b["pairs"] for b in meas)  # measured as before, after the damage too
+        last = sub.health()[-1].body
+        assert last["state"] == "ended" and last["bad_frames"] == 1
+        assert last["frames"] == len(frames) - 1
+        assert last["last_error"] == f"frame {bad}: the source returned no image"
+        code, _ = stop_worker(proc)
+        assert code == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sub.close()
+
+
 def test_sim_worker_produces_live_frames_at_its_rate(bundle, tmp_path):
     site, endpoint = worker_site(bundle, tmp_path, source="sim://c2-p5?fps=10&seed=0")
     sub = Subscriber(endpoint)

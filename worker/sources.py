@@ -31,6 +31,7 @@ RATES = ("real", "fast")
 STREAM_SCHEMES = ("rtsp://", "rtmp://", "http://", "https://")
 STREAM_TIMEOUT_MS = 5000  # FFmpeg gives up opening or reading a stream after this
 DEFAULT_SIM_FPS = 30.0
+MAX_BAD_FRAMES_IN_A_ROW = 10  # a file whose frames fail this often in a row has ended
 
 
 class SourceError(RuntimeError):
@@ -271,7 +272,11 @@ class StreamSource(_Capture):
 
 
 class VideoFileSource:
-    """A video file, paced at its own frame rate (a stand-in camera) or as fast as measured."""
+    """A video file, paced at its own frame rate (a stand-in camera) or as fast as measured.
+
+    A frame that cannot be decoded before the file's end (damaged bytes) is handed on as no
+    image, so the worker counts and reports it and goes on with the next; it used to end the
+    file there (and with --loop start it over, never reaching the rest)."""
 
     def __init__(self, path: Path, rate: str = "real"):
         self.file = FileSource(path)
@@ -279,27 +284,35 @@ class VideoFileSource:
         self.keep_newest = rate == "real"
         self.cap: cv2.VideoCapture | None = None
         self.fps = 0.0
-        self.read_count = 0
+        self.frame_count = 0  # as the container says; 0 when it does not
+        self.read_count = 0  # frames decoded
+        self.position = 0  # frames read, decoded or not
+        self.misses = 0  # frames in a row that could not be decoded
         self.started_s = 0.0
 
     def open(self) -> None:
-        self.cap, self.fps, _ = self.file.open()
-        self.read_count = 0
+        self.cap, self.fps, self.frame_count = self.file.open()
+        self.read_count = self.position = self.misses = 0
         self.started_s = time.monotonic()
 
     def read(self) -> tuple[float, np.ndarray | None]:
         assert self.cap is not None
         if self.rate == "real":
-            due = self.started_s + self.read_count / self.fps
+            due = self.started_s + self.position / self.fps
             wait = due - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
         ok, image = self.cap.read()
         t_s = time.time()
+        self.position += 1
         if not ok:
             if self.read_count == 0:
                 raise SourceError(f"{self.file.path}: no frame could be decoded")
-            raise EndOfSource(str(self.file.path))
+            self.misses += 1
+            if self.position >= self.frame_count or self.misses > MAX_BAD_FRAMES_IN_A_ROW:
+                raise EndOfSource(str(self.file.path))
+            return t_s, None  # damaged: the worker says so and takes the next
+        self.misses = 0
         self.read_count += 1
         return t_s, image
 
