@@ -345,7 +345,8 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
     """Reads and validates a site file; raises SiteError listing every problem found."""
     path = Path(path)
     try:
-        data_bytes = path.read_bytes()
+        with open(path, "rb") as fh:  # never more than the limit into memory (/dev/zero...)
+            data_bytes = fh.read(MAX_SITE_BYTES + 1)
     except OSError as exc:
         raise SiteError([Problem(str(path), 0, "file", f"cannot read: {exc.strerror}")]) from None
     if len(data_bytes) > MAX_SITE_BYTES:

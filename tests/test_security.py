@@ -1,9 +1,11 @@
 """CURVE: a worker with a listed key reaches the hub's subscriber; one with an unlisted key, or
 without CURVE, is refused at the handshake; key files are private; `topside keys` makes them."""
 
+import re
 import socket
 import stat
 import time
+from pathlib import Path
 
 import pytest
 import zmq
@@ -92,3 +94,48 @@ def test_a_missing_or_garbled_key_says_which_file(tmp_path):
     (tmp_path / "hub.key").write_text("garbage")
     with pytest.raises(KeysError, match=r"hub\.key: not a CURVE key file"):
         HubAuth(zmq.Context.instance(), tmp_path)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+FOLDERS = ("console", "worker", "db", "bench", "tests")
+SOURCES = sorted(p for folder in FOLDERS for p in (ROOT / folder).rglob("*.py"))
+
+
+def test_no_pickle_anywhere():
+    """Messages, stores and files are data: no module unpickles anything (pickle, its kin,
+    pyzmq's *_pyobj, numpy's allow_pickle)."""
+    banned = re.compile(
+        r"^\s*(import|from)\s+(c?pickle|dill|shelve|joblib|cloudpickle)\b"
+        r"|_py"
+        "obj\\(|allow_pick"
+        "le\\s*=\\s*True",
+        re.M,
+    )  # split so this file does not match itself
+    found = [f"{p.relative_to(ROOT)}: {m.group(0).strip()}" for p in SOURCES
+             for m in banned.finditer(p.read_text())]  # fmt: skip
+    assert len(SOURCES) > 50 and found == []
+
+
+def test_every_socket_binds_to_this_host_by_default(tmp_path):
+    """What a user does not set listens on 127.0.0.1 only: the hub's publish and control
+    sockets, each worker's (a camera without an endpoint in the site), the console's web
+    server; and no source binds a wildcard address."""
+    from console.cli import build_parser
+    from console.hub import DEFAULT_PUBLISH, control_for
+    from db.site import camera_endpoint, parse_site
+    from tests.test_site import example_text, write_site
+
+    parser = build_parser()
+    publish = parser.parse_args(["hub"]).publish
+    assert publish == DEFAULT_PUBLISH == "tcp://127.0.0.1:5600"
+    assert control_for(publish) == "tcp://127.0.0.1:5601"
+    console = parser.parse_args(["console"])
+    assert console.hub == publish and console.host == "127.0.0.1"
+    site = parse_site(write_site(tmp_path, example_text()))
+    assert all(not c.endpoint for c in site.cameras)
+    assert {camera_endpoint(site, c).rpartition(":")[0] for c in site.cameras} == {
+        "tcp://127.0.0.1"
+    }
+    wildcard = re.compile(r"tcp://(\*|0\.0\.0\.0|\[::\])|[\"']0\.0\.0\.0[\"']")
+    product = [p for p in SOURCES if p.parts[len(ROOT.parts)] in ("console", "worker", "db")]
+    assert [str(p) for p in product if wildcard.search(p.read_text())] == []

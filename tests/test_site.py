@@ -216,3 +216,24 @@ def test_a_board_pair_claims_all_its_ids_and_needs_room_between_markers(tmp_path
     tight = example_text() + BOARD.replace("board_gap_m = 0.1", "board_gap_m = 0.05")
     (p,) = problems(write_site(tmp_path, tight))
     assert "pair[2].board_gap_m: 0.05 m is under two modules (0.100 m)" in p
+
+
+def test_a_site_file_over_the_limit_is_refused_in_one_line_without_reading_it_all(tmp_path):
+    """A valid site padded with comments past MAX_SITE_BYTES: one line saying so; /dev/zero
+    (endless) is refused the same way, so the parser never holds more than the limit."""
+    from db.site import MAX_SITE_BYTES
+
+    text = example_text()
+    big = write_site(tmp_path, text + "#" * (MAX_SITE_BYTES - len(text.encode())) + "\n")
+    assert big.stat().st_size == MAX_SITE_BYTES + 1
+    for path in (big, Path("/dev/zero")):
+        with pytest.raises(SiteError) as err:
+            parse_site(path)
+        (problem,) = err.value.problems
+        assert (
+            str(problem) == f"{path}:0: file: larger than {MAX_SITE_BYTES} bytes; not a site file"
+        )
+    r = topside("site", "check", str(big))
+    assert r.returncode != 0 and r.stdout.strip().splitlines() == [
+        f"{big}:0: file: larger than {MAX_SITE_BYTES} bytes; not a site file"
+    ]

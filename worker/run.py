@@ -50,6 +50,7 @@ HEARTBEAT_S = 0.5  # twice the 1 Hz the protocol asks for, so a late one still m
 POLL_S = 0.1  # the main loop looks at the stop flag at least this often
 LINGER_MS = 200  # on exit, queued messages get this long to leave: SIGTERM to exit < 1 s
 JOIN_S = 0.3
+MAX_SUBSCRIPTION_BYTES = 1024  # a subscription is a topic prefix (at most 128 bytes) and a flag
 
 
 class WorkerError(Exception):
@@ -292,6 +293,7 @@ class Worker:
         # XPUB is a PUB that also hears subscriptions: a file read fast waits for the first.
         sock = ctx.socket(zmq.XPUB)
         sock.setsockopt(zmq.LINGER, LINGER_MS)
+        sock.setsockopt(zmq.MAXMSGSIZE, MAX_SUBSCRIPTION_BYTES)  # all a subscriber sends
         try:
             if c.connect:
                 sock.connect(c.endpoint)
