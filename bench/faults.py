@@ -12,6 +12,7 @@ simulated workers (the half model, 960x540, at 30 fps), each fault injected at a
   link cut              the TCP link between a worker and the hub (a proxy made here: the
                         hub connects to the site's endpoint, the proxy forwards to the
                         worker's) passes nothing for 4 s, then all again
+  link reset            the same link's connections closed, none carried for 4 s
   disk full             the store's tmpfs filled to the last byte for 4 s, then freed
   reader lock           a read transaction open on the store for 6 s (no checkpoint passes it)
   writer lock           BEGIN IMMEDIATE held for 7 s, past the hub's 5 s busy timeout
@@ -48,6 +49,7 @@ import subprocess
 import sys
 import tempfile
 import termios
+import textwrap
 import threading
 import time
 from collections.abc import Callable
@@ -476,6 +478,19 @@ def link_cut(s: Session, rng: random.Random) -> Outcome:
     return Outcome("link cut 4 s (proxy)", cam, t0, t1, first_fresh_row(s, cam, t1))
 
 
+def link_reset(s: Session, rng: random.Random) -> Outcome:
+    """As link_cut, but the connections are closed at once (a router restarting): what was in
+    flight is gone, and the hub's ZeroMQ connects again through the proxy."""
+    t0 = time.time()
+    s.proxy.cut()
+    s.proxy.reset()
+    time.sleep(4.0)
+    t1 = time.time()
+    s.proxy.restore()
+    cam = s.PROXIED
+    return Outcome("link reset, down 4 s (proxy)", cam, t0, t1, first_fresh_row(s, cam, t1))
+
+
 def disk_full(s: Session, rng: random.Random, mounted: str | None) -> Outcome:
     t0 = time.time()
     if mounted is not None:
@@ -563,7 +578,7 @@ def run(seed: int, scenario: str, fps: float, emit: Callable[[str], None]) -> li
                 (first_session,) = read_store(s.store, "select id from sessions")[0]
                 faults = [
                     kill_worker, kill_hub, kill_console, stall_worker,
-                    lambda s, r: stream_dies(s, r, video), link_cut,
+                    lambda s, r: stream_dies(s, r, video), link_cut, link_reset,
                     lambda s, r: disk_full(s, r, mounted), reader_lock, writer_lock,
                 ]  # fmt: skip
                 for fault in faults:
@@ -654,6 +669,17 @@ def report(outcomes: list[Outcome], emit: Callable[[str], None]) -> None:
             f"{f'{o.not_landed}/{o.sent}':>16} {rec:>9} {f'{o.gap_s:.2f} / {held:.2f}':>15}  "
             f"{o.integrity}" + (f"  ({o.note})" if o.note else "")
         )
+    legend = (
+        "committed lost: rows committed before the fault and missing after it (all tables); "
+        "not landed/sent: the pair measurements a witness subscribed to the workers saw sent "
+        "from 1 s before the fault to the next fault, of the camera hit (all cameras for the "
+        "hub and the store), that are not in pair_measurements; recover s: from the fault's "
+        "removal to the first row captured after it recorded (the store faults: to the hub's "
+        "'store written again' event; the console: a new subscriber's first cone state); gap s: "
+        "the largest gap in the capture times of the rows of the camera hit (all cameras) "
+        "around the fault; held s: how long the fault was in place"
+    )
+    emit(textwrap.fill(legend, 100))
     emit("")
     emit("What each fault left in the store (events and alarms raised in its window):")
     for o in outcomes:
