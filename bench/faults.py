@@ -13,7 +13,8 @@ simulated workers (the half model, 960x540, at 30 fps), each fault injected at a
                         hub connects to the site's endpoint, the proxy forwards to the
                         worker's) passes nothing for 4 s, then all again
   link reset            the same link's connections closed, none carried for 4 s
-  disk full             the store's tmpfs filled to the last byte for 4 s, then freed
+  disk full             the store's tmpfs filled to the last byte until a write of the hub
+                        fails, then 4 s more, then freed
   reader lock           a read transaction open on the store for 6 s (no checkpoint passes it)
   writer lock           BEGIN IMMEDIATE held for 7 s, past the hub's 5 s busy timeout
 
@@ -505,10 +506,33 @@ def disk_full(s: Session, rng: random.Random, mounted: str | None) -> Outcome:
             fh.write(b"\0" * 512)
             fh.flush()
     t0 = time.time()
+    # The WAL's pages are written again after each checkpoint: the first write that fails is
+    # the one that must grow a file. From then on, 4 s more.
+    sql = "select count(*) from events where kind = 'store' and t_s >= ?"
+    failing = s.wait_for(lambda: hub_says(s, "disk is full"), 30.0)
     time.sleep(4.0)
     t1 = time.time()
     filler.unlink()
-    return Outcome("disk full 4 s", None, t0, t1, store_written_again(s, t1))
+    note = "" if failing else "no write failed in 30 s"
+    written = store_written_again(s, t1)
+    if written is not None and not read_store(s.store, sql, [t0 - 1.0])[0][0]:
+        note = "no store event recorded"
+    return Outcome("disk full 4 s after a write failed", None, t0, t1, written, note=note)
+
+
+def hub_says(s: Session, words: str, timeout_s: float = 1.5) -> bool:
+    """Whether the hub's next session message has `words` in its last error."""
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.connect(s.publish)
+    sub.setsockopt(zmq.SUBSCRIBE, b"session.")
+    try:
+        if not sub.poll(int(timeout_s * 1000)):
+            return False
+        body = protocol.decode(sub.recv_multipart()).body
+        return words in (body.get("last_error") or "") and body.get("rows_pending", 0) > 0
+    finally:
+        sub.close(0)
 
 
 def reader_lock(s: Session, rng: random.Random) -> Outcome:
@@ -623,17 +647,12 @@ def finish(s: Session, outcomes: list[Outcome], first_session: int) -> None:
             sent = [key for key in sent if key[0] == o.camera]
         o.sent = len(sent)
         o.not_landed = sum(key not in stored for key in sent)
-        cams = [o.camera] if o.camera else s.cameras
-        times = [
-            r[0]
-            for r in read_store(
-                s.store,
-                "select t_s from pair_measurements where t_s between ? and ? and camera in "
-                f"({', '.join('?' * len(cams))})",
-                [o.fault_s - 1.0, o.window_end_s, *cams],
-            )
-        ]
-        o.gap_s = max_gap_s(times)
+        gaps = []  # of each camera hit: a hole in one is not filled by another's rows
+        for cam in [o.camera] if o.camera else s.cameras:
+            sql = "select t_s from pair_measurements where camera = ? and t_s between ? and ?"
+            times = read_store(s.store, sql, [cam, o.fault_s - 1.0, o.window_end_s])
+            gaps.append(max_gap_s([r[0] for r in times]))
+        o.gap_s = min(gaps)  # the hole every camera hit has
         inside = [e for e in events if o.fault_s - 0.5 <= e[0] <= o.window_end_s]
         o.events = [f"{kind}: {text}" for _, kind, _, text in inside if kind != "late"]
         o.events += [

@@ -172,6 +172,7 @@ class Recorder:
     _results: deque = field(default_factory=deque, repr=False)  # the writer's, not yet taken
     _writer: threading.Thread | None = field(default=None, repr=False)
     _writer_conn: sqlite3.Connection | None = field(default=None, repr=False)
+    _writer_ident: int | None = field(default=None, repr=False)  # the thread using it
     _stop: threading.Event = field(default_factory=threading.Event, repr=False)
 
     def _add(self, table: str, row: tuple) -> None:
@@ -184,10 +185,13 @@ class Recorder:
         """Flushes from a thread of its own every flush_s, on a connection connect() opens in
         it; results() hands its flushes to the caller's loop. flush() may still be called (it
         waits for a batch in flight, so rows land in the order they came)."""
+        if self.writing:
+            return
         ready = threading.Event()
 
         def run() -> None:
             self._writer_conn = connect()
+            self._writer_ident = threading.get_ident()
             ready.set()
             try:
                 while not self._stop.wait(self.flush_s):
@@ -198,6 +202,7 @@ class Recorder:
                     if result.written or result.error:
                         self._results.append(result)
             finally:
+                self._writer_ident = None
                 self._writer_conn.close()
                 self._writer_conn = None
 
@@ -302,8 +307,8 @@ class Recorder:
                 n = self._in_flight = sum(len(v) for v in batch.values())
             if n == 0:
                 return FlushResult()
-            on_writer = threading.current_thread() is self._writer
-            conn = self._writer_conn if on_writer and self._writer_conn else self.db.conn
+            on_writer = threading.get_ident() == self._writer_ident
+            conn = self._writer_conn if on_writer else self.db.conn
             try:
                 with conn:  # one transaction: all of the batch or none of it
                     for table, rows in batch.items():
