@@ -192,9 +192,10 @@ def integrity(store: Path) -> str:
     return ", ".join(r[0] for r in read_store(store, "pragma integrity_check"))
 
 
-def max_gap_s(times: list[float]) -> float:
+def max_gap_s(times: list[float]) -> tuple[float, float | None]:
+    """The largest gap between successive times, and the time it starts at."""
     times = sorted(times)
-    return max((b - a for a, b in itertools.pairwise(times)), default=0.0)
+    return max(((b - a, a) for a, b in itertools.pairwise(times)), default=(0.0, None))
 
 
 # ---------------------------------------------------------------- the witness
@@ -388,6 +389,7 @@ class Outcome:
     sent: int = 0
     gap_s: float = 0.0
     session_ids: list = dataclasses.field(default_factory=list)
+    gaps: list = dataclasses.field(default_factory=list)  # per camera hit, for the report
     events: list = dataclasses.field(default_factory=list)
 
 
@@ -517,7 +519,7 @@ def disk_full(s: Session, rng: random.Random, mounted: str | None) -> Outcome:
     written = store_written_again(s, t1)
     if written is not None and not read_store(s.store, sql, [t0 - 1.0])[0][0]:
         note = "no store event recorded"
-    return Outcome("disk full 4 s after a write failed", None, t0, t1, written, note=note)
+    return Outcome("disk full 4 s (after failing)", None, t0, t1, written, note=note)
 
 
 def hub_says(s: Session, words: str, timeout_s: float = 1.5) -> bool:
@@ -651,12 +653,16 @@ def finish(s: Session, outcomes: list[Outcome], first_session: int) -> None:
         for cam in [o.camera] if o.camera else s.cameras:
             sql = "select t_s from pair_measurements where camera = ? and t_s between ? and ?"
             times = read_store(s.store, sql, [cam, o.fault_s - 1.0, o.window_end_s])
-            gaps.append(max_gap_s([r[0] for r in times]))
+            gap_s, from_s = max_gap_s([r[0] for r in times])
+            gaps.append(gap_s)
+            if from_s is not None:
+                o.gaps.append(f"{cam} {gap_s:.2f} s from {from_s - o.fault_s:+.2f} s")
         o.gap_s = min(gaps)  # the hole every camera hit has
         inside = [e for e in events if o.fault_s - 0.5 <= e[0] <= o.window_end_s]
-        o.events = [f"{kind}: {text}" for _, kind, _, text in inside if kind != "late"]
-        o.events += [
-            f"alarm raised: {a}" for t, a, _ in alarms if o.fault_s - 0.5 <= t <= o.window_end_s
+        said = [(t, f"{kind}: {text}") for t, kind, _, text in inside if kind != "late"]
+        said += [(t, f"alarm raised: {a}") for t, a, _ in alarms if o.fault_s - 0.5 <= t]
+        o.events = [
+            f"{t - o.fault_s:+6.2f} s  {text}" for t, text in sorted(said) if t <= o.window_end_s
         ]
         o.session_ids = sorted(set(o.session_ids))
         if o.session_ids != [first_session]:
@@ -695,23 +701,26 @@ def report(outcomes: list[Outcome], emit: Callable[[str], None]) -> None:
         "hub and the store), that are not in pair_measurements; recover s: from the fault's "
         "removal to the first row captured after it recorded (the store faults: to the hub's "
         "'store written again' event; the console: a new subscriber's first cone state); gap s: "
-        "the largest gap in the capture times of the rows of the camera hit (all cameras) "
-        "around the fault; held s: how long the fault was in place"
+        "the largest gap in the capture times of the camera's rows around the fault (the hub "
+        "and the store faults: the least of the cameras' largest gaps, the hole they all have); "
+        "held s: how long the fault was in place"
     )
     emit(textwrap.fill(legend, 100))
     emit("")
     emit("What each fault left in the store (events and alarms raised in its window):")
     for o in outcomes:
         emit(f"  {o.fault}" + (f" [{o.camera}]" if o.camera else ""))
+        emit(f"    (times from the fault; removed at +{o.removed_s - o.fault_s:.2f} s; "
+             f"largest gaps in the capture times: {'; '.join(o.gaps) or 'none'})")  # fmt: skip
         seen = []
         for e in o.events:
             short = e if len(e) <= 140 else e[:137] + "..."
             if short not in seen:
                 seen.append(short)
-        for e in seen[:12]:
+        for e in seen[:16]:
             emit(f"    {e}")
-        if len(seen) > 12:
-            emit(f"    ... and {len(seen) - 12} more")
+        if len(seen) > 16:
+            emit(f"    ... and {len(seen) - 16} more")
 
 
 def main(argv: list[str] | None = None) -> int:
