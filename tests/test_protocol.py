@@ -205,10 +205,10 @@ def multipart(draw) -> list[bytes]:
     topic, payload = well_formed(kind)
     body = msgpack.unpackb(payload)
     if how == "fields":
-        body.update(draw(st.dictionaries(st.sampled_from([*FIELDS, "v"]), VALUES, max_size=4)))
         if kind == "meas" and draw(st.booleans()):
             pair = body["pairs"][0]
             pair.update(draw(st.dictionaries(st.sampled_from(sorted(pair)), VALUES, max_size=3)))
+        body.update(draw(st.dictionaries(st.sampled_from([*FIELDS, "v"]), VALUES, max_size=4)))
         return [draw(st.sampled_from([topic, *TOPICS])), msgpack.packb(body, use_bin_type=True)]
     if how == "cut":
         return [topic, payload[: draw(st.integers(0, len(payload)))]]
