@@ -24,10 +24,12 @@ the same rows after), the measurements the workers sent that never landed (a wit
 subscribes to every worker directly and compares the rows it saw with pair_measurements),
 the time to recover (fault removed -> the camera's first fresh row recorded, or for the store
 faults the hub's event that the store is written again), and the largest gap in the
-capture times of the affected camera's rows (or of all rows) against the fault's length.
-The store is on a tmpfs mounted here (root); without one the disk-full row says why.
+capture times of the affected camera's rows (of every camera's, for the hub and the store)
+against the fault's length. The store is on a tmpfs mounted here (root); without one the
+disk-full row says why.
 
-`.venv/bin/python bench/faults.py` (about 4 minutes); writes bench/results/faults-<hash>.txt.
+`.venv/bin/python bench/faults.py [--seed N]` (about 3 minutes); writes
+bench/results/faults-<hash>.txt.
 """
 
 from __future__ import annotations
