@@ -549,3 +549,22 @@ def test_alarms_raised_acknowledged_over_the_control_socket_and_garbage_refused(
     assert [(r["what"], r["operator"]) for r in log] == [
         ("raised", None), ("acknowledged", "anna@bridge"),
     ]  # fmt: skip
+
+
+def test_a_stream_that_fails_and_comes_back_is_an_event_each_way(hub_here):
+    """The worker stays up while its source is lost: its heartbeats say so, and the hub records
+    the outage as events (with the worker's error), so the gap in the camera's rows is told."""
+    hub, t0 = hub_here, time.time()
+    states = ["opening", "live", "live", "reconnecting", "reconnecting", "live", "live"]
+    error = "rtsp://cam1: the stream broke off"
+    for k, state in enumerate(states):
+        body = {"camera": "cam1", "seq": k, "t_s": t0 + k / 2, "state": state, "fps": 30.0,
+                "last_error": error if state != "live" else None}  # fmt: skip
+        hub.handle(protocol.encode("health", "cam1", body), t0 + k / 2)
+    hub.recorder.flush()
+    said = [e for e in hub.db["events"].rows if e["kind"] == "camera"]
+    assert [e["text"] for e in said] == [
+        "camera cam1: stream reconnecting: rtsp://cam1: the stream broke off",
+        "camera cam1: stream live again",
+    ]
+    assert [e["t_s"] - t0 for e in said] == pytest.approx([1.5, 2.5])
