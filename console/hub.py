@@ -36,7 +36,7 @@ from console import rules
 from console.alarms import Alarm, AlarmBook, Transition
 from console.cones import ConeState, ConeTracker, epochs
 from console.drones import DroneTimer, HandoverWatch, drone_conditions
-from db.record import Recorder, open_session, site_id_for
+from db.record import Recorder, last_recorded, open_session, site_id_for
 from db.site import Site, camera_endpoint
 from db.store import db_path, latest_calibration, open_store
 from worker import notify, protocol
@@ -90,6 +90,7 @@ class HubStats:
     late: int = 0
     cone_states: int = 0
     tracking_errors: int = 0
+    relinks: int = 0  # links to workers connected again after they closed
     last_error: str | None = None
 
 
@@ -138,20 +139,17 @@ class Hub:
         self.sub.setsockopt(zmq.RCVHWM, 100_000)
         self.sub.setsockopt(zmq.MAXMSGSIZE, protocol.MAX_MESSAGE_BYTES + 1024)
         self.auth = None  # CURVE: only the listed worker keys get in (worker/security.py)
-        self.monitor = None  # the subscriber's failed handshakes: who was refused, and why
         self.refused: dict[str, tuple[float, str]] = {}  # who -> (when last, why)
         if keys is not None:
             from worker.security import HubAuth
 
             self.auth = HubAuth(self.ctx, Path(keys))
             self.auth.secure(self.sub)
-            self.monitor = self.sub.get_monitor_socket(HANDSHAKE_FAILED)
         for kind in (b"meas.", b"health.", b"snap."):
             self.sub.setsockopt(zmq.SUBSCRIBE, kind)
-        for ep in self.connect:
-            self.sub.connect(ep)
-        for ep in self.bind:
-            self.sub.bind(ep)
+        # One monitor (a socket has one): links that close, and with CURVE the peers refused.
+        watched = zmq.EVENT_DISCONNECTED | (HANDSHAKE_FAILED if self.auth is not None else 0)
+        self.links = self.sub.get_monitor_socket(watched)
         self.pub = self.ctx.socket(zmq.XPUB)
         self.pub.setsockopt(zmq.LINGER, 0)
         self.pub.setsockopt(zmq.XPUB_VERBOSE, 1)
@@ -166,9 +164,16 @@ class Hub:
             self.control.setsockopt(zmq.LINGER, 0)
             self.control.setsockopt(zmq.MAXMSGSIZE, MAX_REQUEST_BYTES)
             self.control.bind(control)
+        # The subscriber connects last: its connections take ephemeral local ports, and the
+        # port beside the publisher's (the control socket's) must not be one of them.
+        for ep in self.connect:
+            self.sub.connect(ep)
+        for ep in self.bind:
+            self.sub.bind(ep)
         self.alarms = AlarmBook(record=self._alarm_transition)
         self.latest: dict[str, tuple[ConeState, float]] = {}  # cone -> (state, hub clock)
         self.store_error: str | None = None
+        self._store_failed_s = 0.0
         self.drones: dict[str, DroneTimer] = {}  # drone cameras on station
         self.flight_min = {c.id: c.flight_min for c in site.cameras if c.flight_min}
         watchers = [p for c in site.cameras for p in c.pairs]
@@ -185,10 +190,20 @@ class Hub:
         self._last_alarms_s = 0.0
         self._last_alarm_publish_s = 0.0
         now = time.time()
+        data = {"pid": os.getpid(), "store": str(self.store_path)}
+        if self.resumed:
+            last_s, clean = last_recorded(self.db, self.session_id)
+            if last_s is not None:
+                data |= {"last_row_s": last_s, "gap_s": now - last_s, "clean_stop": clean}
+                if not clean:
+                    self.recorder.event(
+                        now, "hub", "hub",
+                        f"hub had stopped without saying so (killed or crashed): nothing "
+                        f"recorded for {now - last_s:.1f} s, since its last row",
+                        data,
+                    )  # fmt: skip
         text = "hub resumed the session" if self.resumed else "hub started a new session"
-        self.recorder.event(
-            now, "hub", "hub", text, {"pid": os.getpid(), "store": str(self.store_path)}
-        )
+        self.recorder.event(now, "hub", "hub", text, data)
 
     # ------------------------------------------------------------ the loop
 
@@ -197,10 +212,10 @@ class Hub:
         poller = zmq.Poller()
         poller.register(self.sub, zmq.POLLIN)
         poller.register(self.pub, zmq.POLLIN)
+        poller.register(self.links, zmq.POLLIN)
         if self.control is not None:
             poller.register(self.control, zmq.POLLIN)
-        if self.monitor is not None:
-            poller.register(self.monitor, zmq.POLLIN)
+        self.recorder.start_writer(lambda: open_store(self.store_path).conn)
         notifier = notify.Notifier()
         notifier.ready(f"recording session {self.session_id}")
         every_s = notify.watchdog_interval_s()
@@ -213,10 +228,10 @@ class Hub:
                     self._drain_sub()
                 if self.pub in events:
                     self._subscriptions()
+                if self.links in events:
+                    self._relink(time.time())
                 if self.control is not None and self.control in events:
                     self._control()
-                if self.monitor is not None and self.monitor in events:
-                    self._handshakes(time.time())
                 self.tick(time.time())
                 if time.monotonic() - last_watchdog > every_s:
                     last_watchdog = time.monotonic()
@@ -232,7 +247,31 @@ class Hub:
                 frames = self.sub.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
                 return
-            self.handle(frames, time.time())
+            now = time.time()
+            try:
+                self.handle(frames, now)
+            except Exception as exc:  # a message the decoder let through must not stop the hub
+                self._decode_error(f"handling a message failed: {exc!r}"[:500], now)
+                log.exception("handling a message failed")
+
+    def _relink(self, now: float) -> None:
+        """A worker's link closed. ZeroMQ connects again by itself after a network error, but
+        not after a protocol error (a message over MAXMSGSIZE): that camera would be gone
+        until the hub restarted. So every link to a worker that closes is connected anew.
+        With CURVE, a peer refused at the handshake is told to _refused."""
+        while True:
+            try:
+                event = recv_monitor_message(self.links, zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            endpoint = event["endpoint"].decode("utf-8", "replace")
+            if event["event"] & HANDSHAKE_FAILED:
+                self._refused(event, endpoint, now)
+            elif event["event"] == zmq.EVENT_DISCONNECTED and endpoint in self.connect:
+                self.sub.disconnect(endpoint)
+                self.sub.connect(endpoint)
+                self.stats.relinks += 1
+                log.info("the link to %s closed: connecting again", endpoint)
 
     def _subscriptions(self) -> None:
         """A console subscribed: send it the last value of every topic it asked for."""
@@ -329,6 +368,7 @@ class Hub:
         elif msg.kind == "health":
             view.last_heartbeat_s = received_s
             view.skews.append(received_s - float(body["t_s"]))
+            self._stream_state(msg.name, (view.health or {}).get("state"), body, received_s)
             view.health = body
             self.recorder.health(body, received_s)
             self._publish("health", msg.name, {**body, **self._seen_by_hub(view), "lost": False})
@@ -336,6 +376,19 @@ class Hub:
             self.recorder.snapshot(body, received_s)
             self.cache[frames[0]] = frames
             self.pub.send_multipart(frames)
+
+    def _stream_state(self, name: str, was: str | None, body: dict, now: float) -> None:
+        """A camera's source stalling, lost or ended, and live again, as its worker says: an
+        event each way, so a stream's outage shows in the data (the worker itself is up)."""
+        state = body["state"]
+        if was == "live" and state in ("stalled", "reconnecting", "failed", "ended"):
+            error = str(body.get("last_error") or "")[:200]
+            text = f"camera {name}: stream {state}" + (f": {error}" if error else "")
+            self.recorder.event(now, "camera", name, text, {"from": was, "to": state})
+        elif state == "live" and was in ("stalled", "reconnecting", "failed", "ended"):
+            self.recorder.event(
+                now, "camera", name, f"camera {name}: stream live again", {"from": was}
+            )
 
     @staticmethod
     def _seen_by_hub(view: CameraView) -> dict:
@@ -375,17 +428,23 @@ class Hub:
                 age_s = now - view.last_heartbeat_s
                 lost = {**last, "state": "lost", "lost": True, "hub_age_s": age_s}
                 self._publish("health", name, lost)
-        if self.recorder.due():
-            result = self.recorder.flush()
-            self.store_error = result.error
-            if result.error:
-                self.stats.last_error = result.error
-                if now - self._last_error_log_s > ERROR_LOG_EVERY_S:
-                    self._last_error_log_s = now
-                    log.error("%s (%d rows kept in memory)", result.error, result.pending)
+        if self.recorder.writing:
+            results = self.recorder.results()
+        else:
+            results = [self.recorder.flush()] if self.recorder.due() else []
+        for result in results:
+            self._stored(result, now)
         if now - self._last_alarms_s >= ALARMS_EVERY_S:
             self._last_alarms_s = now
-            self.alarms.evaluate(self.conditions(now), now)
+            try:
+                self.alarms.evaluate(self.conditions(now), now)
+            except Exception as exc:  # as a tracking error: counted, said, and the hub goes on
+                self.stats.tracking_errors += 1
+                self.stats.last_error = f"alarm rules failed: {exc!r}"[:500]
+                if now - self._last_error_log_s > ERROR_LOG_EVERY_S:
+                    self._last_error_log_s = now
+                    self.recorder.event(now, "hub", "hub", self.stats.last_error)
+                    log.exception("the alarm rules failed")
             if now - self._last_alarm_publish_s >= SESSION_EVERY_S:
                 self._last_alarm_publish_s = now
                 for alarm in self.alarms.alarms.values():
@@ -447,6 +506,32 @@ class Hub:
         self.stats.cone_states += len(out)
         return out
 
+    def _stored(self, result, now: float) -> None:
+        """A flush's outcome: the store-write alarm's condition, and an event when writing
+        fails and when it works again (landing once the store takes rows again), so the time
+        the store could not be written shows in the data."""
+        if result.error:
+            self.stats.last_error = result.error
+            if self.store_error is None:
+                self._store_failed_s = now
+                self.recorder.event(
+                    now, "store", "hub", f"{result.error}: rows kept in memory",
+                    {"pending": result.pending, "dropped": self.recorder.dropped},
+                )  # fmt: skip
+            if now - self._last_error_log_s > ERROR_LOG_EVERY_S:
+                self._last_error_log_s = now
+                log.error("%s (%d rows kept in memory)", result.error, result.pending)
+        elif self.store_error is not None:
+            failed_s = now - self._store_failed_s
+            self.recorder.event(
+                now, "store", "hub",
+                f"store written again after {failed_s:.1f} s: the rows kept meanwhile are "
+                f"recorded, {self.recorder.dropped} dropped in all",
+                {"failed_s": failed_s, "written": result.written, "dropped": self.recorder.dropped},
+            )  # fmt: skip
+            log.info("store written again after %.1f s", failed_s)
+        self.store_error = result.error
+
     # ------------------------------------------------------------ alarms
 
     def conditions(self, now: float) -> list[rules.Condition]:
@@ -487,36 +572,30 @@ class Hub:
             out += rules.heading_conditions(heading, self.reach_m, self.min_tolerance_m, lowest)
         return out
 
-    def _handshakes(self, now: float) -> None:
-        """Failed CURVE handshakes on the subscriber: an unlisted key, or a worker without
+    def _refused(self, msg: dict, endpoint: str, now: float) -> None:
+        """A failed CURVE handshake on the subscriber: an unlisted key, or a worker without
         --keys. An event when a peer first fails (again after a minute of quiet: a refused
         peer is retried every moment), and the key-refused alarm while it goes on."""
         keys = []
         while self.auth is not None and self.auth.refused:
             keys.append(self.auth.refused.popleft()[1])  # the keys ZAP turned away
         cameras = {camera_endpoint(self.site, c): c.id for c in self.site.cameras}
-        while True:
-            try:
-                msg = recv_monitor_message(self.monitor, zmq.NOBLOCK)
-            except zmq.Again:
-                return
-            endpoint = str(msg.get("endpoint", b"?"), "utf-8", "replace")
-            who = f"camera {cameras[endpoint]}" if endpoint in cameras else endpoint
-            if msg["event"] == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
-                why = "its key is not listed" + (f" ({keys.pop(0)})" if keys else "")
-            elif msg["event"] == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL or (
-                msg.get("value") == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH
-            ):  # a plain peer hangs up on the CURVE greeting
-                why = "it broke off the handshake (a worker without --keys, or another hub's key)"
-            else:
-                why = f"the handshake failed (ZMTP error {msg.get('value', 0):#x})"
-            last = self.refused.get(who, (-math.inf, ""))[0]
-            if now - last > rules.REFUSED_SHOWN_S:
-                self.recorder.event(
-                    now, "security", "hub", f"refused {who} ({endpoint}): {why}",
-                    {"endpoint": endpoint, "event": msg["event"], "value": msg.get("value")},
-                )  # fmt: skip
-            self.refused[who] = (now, why)
+        who = f"camera {cameras[endpoint]}" if endpoint in cameras else endpoint
+        if msg["event"] == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+            why = "its key is not listed" + (f" ({keys[-1]})" if keys else "")
+        elif msg["event"] == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL or (
+            msg.get("value") == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH
+        ):  # a plain peer hangs up on the CURVE greeting
+            why = "it broke off the handshake (a worker without --keys, or another hub's key)"
+        else:
+            why = f"the handshake failed (ZMTP error {msg.get('value', 0):#x})"
+        last = self.refused.get(who, (-math.inf, ""))[0]
+        if now - last > rules.REFUSED_SHOWN_S:
+            self.recorder.event(
+                now, "security", "hub", f"refused {who} ({endpoint}): {why}",
+                {"endpoint": endpoint, "event": msg["event"], "value": msg.get("value")},
+            )  # fmt: skip
+        self.refused[who] = (now, why)
 
     def _handover(self, h, now: float) -> None:
         item = {"pair": h.pair, "from": h.from_camera, "to": h.to_camera, "t_s": h.first_s,
@@ -615,6 +694,7 @@ class Hub:
             "decode_errors": self.stats.decode_errors,
             "late": self.stats.late,
             "tracking_errors": self.stats.tracking_errors,
+            "relinks": self.stats.relinks,
             "last_error": self.stats.last_error,
             "lost_messages": {k: v.lost_messages for k, v in self.cameras.items()},
         }
@@ -633,19 +713,19 @@ class Hub:
         )
 
     def close(self) -> None:
+        self.recorder.stop_writer()
         for _ in range(3):
             if not self.recorder.flush().error:
                 break
             time.sleep(0.2)
         self.recorder.event(time.time(), "hub", "hub", "hub stopped")
         self.recorder.flush()
+        self.sub.disable_monitor()
+        self.links.close(0)
         self.sub.close(0)
         self.pub.close(0)
         if self.control is not None:
             self.control.close(0)
-        if self.monitor is not None:
-            self.sub.disable_monitor()
-            self.monitor.close(0)
         if self.auth is not None:
             self.auth.stop()
         self.db.conn.close()

@@ -1,10 +1,12 @@
 """CURVE: a worker with a listed key reaches the hub's subscriber; one with an unlisted key, or
 without CURVE, is refused at the handshake; key files are private; `topside keys` makes them."""
 
+import re
 import socket
 import stat
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 import zmq
@@ -163,3 +165,48 @@ def test_a_worker_or_hub_with_a_missing_key_folder_says_so_in_one_line(tmp_path)
     r = topside("hub", "--site", site_path, "--db", tmp_path / "s.sqlite", "--keys", tmp_path)
     assert r.returncode == 2 and "no folder of worker keys" in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+ROOT = Path(__file__).resolve().parents[1]
+FOLDERS = ("console", "worker", "db", "bench", "tests")
+SOURCES = sorted(p for folder in FOLDERS for p in (ROOT / folder).rglob("*.py"))
+
+
+def test_no_pickle_anywhere():
+    """Messages, stores and files are data: no module unpickles anything (pickle, its kin,
+    pyzmq's *_pyobj, numpy's allow_pickle)."""
+    banned = re.compile(
+        r"^\s*(import|from)\s+(c?pickle|dill|shelve|joblib|cloudpickle)\b"
+        r"|_py"
+        "obj\\(|allow_pick"
+        "le\\s*=\\s*True",
+        re.M,
+    )  # split so this file does not match itself
+    found = [f"{p.relative_to(ROOT)}: {m.group(0).strip()}" for p in SOURCES
+             for m in banned.finditer(p.read_text())]  # fmt: skip
+    assert len(SOURCES) > 50 and found == []
+
+
+def test_every_socket_binds_to_this_host_by_default(tmp_path):
+    """What a user does not set listens on 127.0.0.1 only: the hub's publish and control
+    sockets, each worker's (a camera without an endpoint in the site), the console's web
+    server; and no source binds a wildcard address."""
+    from console.cli import build_parser
+    from console.hub import DEFAULT_PUBLISH, control_for
+    from db.site import camera_endpoint, parse_site
+    from tests.test_site import example_text, write_site
+
+    parser = build_parser()
+    publish = parser.parse_args(["hub"]).publish
+    assert publish == DEFAULT_PUBLISH == "tcp://127.0.0.1:5600"
+    assert control_for(publish) == "tcp://127.0.0.1:5601"
+    console = parser.parse_args(["console"])
+    assert console.hub == publish and console.host == "127.0.0.1"
+    site = parse_site(write_site(tmp_path, example_text()))
+    assert all(not c.endpoint for c in site.cameras)
+    assert {camera_endpoint(site, c).rpartition(":")[0] for c in site.cameras} == {
+        "tcp://127.0.0.1"
+    }
+    wildcard = re.compile(r"tcp://(\*|0\.0\.0\.0|\[::\])|[\"']0\.0\.0\.0[\"']")
+    product = [p for p in SOURCES if p.parts[len(ROOT.parts)] in ("console", "worker", "db")]
+    assert [str(p) for p in product if wildcard.search(p.read_text())] == []
