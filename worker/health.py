@@ -9,11 +9,16 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 FPS_WINDOW_S = 1.0  # fps, markers seen and worst reprojection: over the last second
 PROC_WINDOW_S = 10.0  # processing time percentiles: over the last 10 s
 STALL_S = 1.0  # a live source with no frame for this long is stalled
+IMAGE_EVERY_S = 1.0  # the image statistics: of one frame a second at most
+IMAGE_WIDTH_PX = 320  # ... downscaled to this width, so they do not depend on the frame size
+SATURATED = 250  # grey levels at or above: clipped white
+IMAGE_FIELDS = ("brightness", "saturated", "contrast", "sharpness")
 
 
 def one_line(text: object, limit: int = 300) -> str:
@@ -26,6 +31,29 @@ def marker_side_px(corners_px: np.ndarray) -> float:
     """Mean side length of a marker's four corners (4, 2)."""
     c = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
     return float(np.mean(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
+
+
+def image_stats(gray: np.ndarray) -> dict[str, float]:
+    """Cheap figures of one grey frame (H, W) uint8 that tell why markers may not decode: mean
+    brightness (0-255), the fraction of saturated pixels, the contrast (the 5-95 % spread of grey
+    levels, 0-255: fog flattens it) and the sharpness (the Laplacian's standard deviation over
+    the grey levels' standard deviation, on a frame INTER_AREA-downscaled to 320 px wide: the same
+    scene gives the same figure at any frame size, and a veil of fog that lowers the contrast
+    does not read as a blur)."""
+    h, w = gray.shape[:2]
+    if w > IMAGE_WIDTH_PX:
+        size = (IMAGE_WIDTH_PX, max(1, round(h * IMAGE_WIDTH_PX / w)))
+        gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+    g = gray.astype(np.float32)
+    std = float(g.std())
+    lap = cv2.Laplacian(g, cv2.CV_32F, ksize=1)
+    p5, p95 = np.percentile(gray, (5, 95))
+    return {
+        "brightness": round(float(g.mean()), 2),
+        "saturated": round(float(np.count_nonzero(gray >= SATURATED)) / gray.size, 5),
+        "contrast": round(float(p95 - p5), 2),
+        "sharpness": round(float(lap.std()) / std, 4) if std > 0.5 else 0.0,
+    }
 
 
 def source_state(state: str, last_frame_s: float | None, now_s: float) -> str:
@@ -62,6 +90,9 @@ class Health:
     _proc: deque[tuple[float, float]] = field(default_factory=deque)  # (time, ms)
     _seen: deque[tuple[float, dict[int, float]]] = field(default_factory=deque)  # id -> px
     _reproj: deque[tuple[float, float]] = field(default_factory=deque)
+    _pairs: deque[tuple[float, tuple[str, ...]]] = field(default_factory=deque)
+    image: dict[str, float] | None = None  # image_stats of the last frame looked at
+    image_s: float | None = None  # when (the window clock)
 
     def record_frame(
         self,
@@ -71,8 +102,10 @@ class Health:
         capture_s: float,
         marker_px: dict[int, float],
         reproj_px: list[float],
+        pairs: tuple[str, ...] = (),
     ) -> None:
-        """One frame measured; marker_px of every marker detected, reproj_px of every pair."""
+        """One frame measured; marker_px of every marker detected, reproj_px and the ids of
+        every pair measured."""
         self.frames += 1
         self.frame_size = frame_size
         self.last_frame_s = capture_s
@@ -81,7 +114,15 @@ class Health:
         self._seen.append((now_s, dict(marker_px)))
         if reproj_px:
             self._reproj.append((now_s, max(reproj_px)))
+        if pairs:
+            self._pairs.append((now_s, tuple(pairs)))
         self._prune(now_s)
+
+    def image_due(self, now_s: float) -> bool:
+        return self.image_s is None or now_s - self.image_s >= IMAGE_EVERY_S
+
+    def record_image(self, now_s: float, stats: dict[str, float]) -> None:
+        self.image, self.image_s = dict(stats), now_s
 
     def record_bad_frame(
         self, now_s: float, error: str, frame_size: tuple[int, int] | None
@@ -107,6 +148,7 @@ class Health:
             (self._frame_times, FPS_WINDOW_S),
             (self._seen, FPS_WINDOW_S),
             (self._reproj, FPS_WINDOW_S),
+            (self._pairs, FPS_WINDOW_S),
             (self._proc, PROC_WINDOW_S),
         ):
             while window and now_s - _time(window[0]) > span:
@@ -144,6 +186,8 @@ class Health:
             # msgpack map keys must be strings for the decoder (strict_map_key)
             "marker_px": {str(k): round(v, 2) for k, v in sorted(seen.items())},
             "reproj_px": None if worst is None else float(worst),
+            "pairs_measured": sorted({p for _, ps in self._pairs for p in ps}),
+            **{k: (self.image or {}).get(k) for k in IMAGE_FIELDS},
             "last_error": self.last_error,
             "last_frame_s": self.last_frame_s,
             "frame_size": None if self.frame_size is None else list(self.frame_size),

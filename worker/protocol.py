@@ -198,6 +198,7 @@ def pair_body(m) -> dict[str, Any]:
         "reproj_px": float(m.reproj_px),
         "solution": m.solution,
         "method": m.method,
+        "roll_deg": float(m.roll_deg),
     }
 
 
@@ -216,6 +217,13 @@ class WireMeasurement:
     jacket_px: float
     topside_px: float
     solution: str
+    roll_deg: float = 0.0  # the topside target turned in its plane against the jacket's
+
+
+def _finite(value: Any) -> float:
+    """An optional number of a message (older workers leave it out): 0 when absent or bad."""
+    ok = isinstance(value, NUMBER) and not isinstance(value, bool) and math.isfinite(value)
+    return float(value) if ok else 0.0
 
 
 def measurements(msg: Message) -> list[WireMeasurement]:
@@ -234,6 +242,7 @@ def measurements(msg: Message) -> list[WireMeasurement]:
             jacket_px=float(p["jacket_px"]),
             topside_px=float(p["topside_px"]),
             solution=str(p.get("solution", "")),
+            roll_deg=_finite(p.get("roll_deg", 0.0)),
         )
         for p in b["pairs"]
     ]

@@ -28,7 +28,8 @@ import zmq
 from db.site import SITE_ENV, Camera, Site, SiteError, camera_endpoint, parse_site
 from worker import software_version
 from worker.calibration import Calibration, CalibrationError, camera_calibration
-from worker.health import STALL_S, Health, marker_side_px, one_line, source_state
+from worker.detect import to_gray
+from worker.health import STALL_S, Health, image_stats, marker_side_px, one_line, source_state
 from worker.measure import CORNERS, METHODS, CameraMeasurer
 from worker.notify import Notifier, watchdog_interval_s
 from worker.protocol import encode, pair_body
@@ -464,7 +465,11 @@ class Worker:
         proc_ms = 1000.0 * (time.perf_counter() - t0)
         marker_px = {int(d.marker_id): marker_side_px(d.corners_px) for d in result.detections}
         reproj = [float(m.reproj_px) for m in result.pairs]
-        self.health.record_frame(time.monotonic(), proc_ms, size, frame.t_s, marker_px, reproj)
+        pairs = tuple(m.pair for m in result.pairs)
+        now = time.monotonic()
+        self.health.record_frame(now, proc_ms, size, frame.t_s, marker_px, reproj, pairs)
+        if self.health.image_due(now):
+            self.health.record_image(now, image_stats(to_gray(image)))
         if self.snap_due_s is None or frame.t_s >= self.snap_due_s:
             self._snapshot(sock, frame, result)
 

@@ -6,7 +6,8 @@ A live worker (worker/run.py) opens a LiveSource from the camera's site-file URI
 - `/dev/videoN`, `usb:N`: a V4L2 device (USB camera or HDMI capture), at the calibration's size;
 - `file:PATH` (relative to the site file): a video at its real rate, or `?rate=fast`;
 - `rtsp://`, `rtmp://`, `http(s)://`: a stream through FFmpeg;
-- `sim://SCENARIO?model=thesis&fps=30&seed=0`: the simulator, rendering live.
+- `sim://SCENARIO?model=thesis&fps=30&seed=0`: the simulator, rendering live; with
+  `&fault=fog:0.9&fault_from_s=3&fault_to_s=8` a fault for a while (worker/sim/faults.py).
 
 A LiveSource's read() blocks until the next frame and stamps it with time.time() at capture;
 it raises SourceError when the source is lost (the worker reopens it with back-off) and
@@ -115,7 +116,7 @@ _OPTIONS = {
     "device": (),
     "file": ("rate", "loop"),
     "stream": (),
-    "sim": ("model", "fps", "seed", "epoch"),
+    "sim": ("model", "fps", "seed", "epoch", "fault", "fault_from_s", "fault_to_s"),
 }
 
 
@@ -334,9 +335,11 @@ class SimSource:
         self.fps = DEFAULT_SIM_FPS
         self.tick = -1
         self.skipped = 0
+        self.faulty = None  # worker.sim.faults.FaultyCamera with ?fault=
 
     def open(self) -> None:
         from worker.sim.bundle import scenario_renderer
+        from worker.sim.faults import FaultError, FaultyCamera, parse_fault
         from worker.sim.scenarios import CAMERA_MODELS, SCENARIOS
 
         where = f"sim://{self.scenario}"
@@ -374,9 +377,14 @@ class SimSource:
                 f"{where}: the scenario has no camera '{self.camera_id}' (cameras: {known})",
                 permanent=True,
             )
+        try:
+            fault = parse_fault(self.options)
+        except FaultError as exc:
+            raise SourceError(f"{where}: {exc}", permanent=True) from None
         motion = spec.motion()
         self.duration_s = motion.duration_s
         self.renderer = scenario_renderer(spec, cam, motion, model, seed)
+        self.faulty = None if fault is None else FaultyCamera(fault, self.renderer)
 
     def read(self) -> tuple[float, np.ndarray | None]:
         """The next frame: with ?epoch=UNIX_S every worker of a scene shares one clock (the
@@ -400,10 +408,14 @@ class SimSource:
             self.skipped += tick - self.tick - 1
         self.tick = tick
         t_s = epoch_wall_s + tick / self.fps if shared is not None else time.time()
-        return t_s, self.renderer.render(float(sim_scene_s(tick, self.fps, self.duration_s)))
+        scene_s = float(sim_scene_s(tick, self.fps, self.duration_s))
+        if self.faulty is not None:
+            return t_s, self.faulty.render(scene_s, tick / self.fps)
+        return t_s, self.renderer.render(scene_s)
 
     def close(self) -> None:
         self.renderer = None
+        self.faulty = None
 
 
 def sim_scene_s(tick: int | np.ndarray, fps: float, duration_s: float) -> np.ndarray:
