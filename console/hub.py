@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import zmq
 
 from console import rules
@@ -75,6 +76,8 @@ class CameraView:
     skews: deque = field(default_factory=lambda: deque(maxlen=20))  # received - sent, s
     latency_ms: float | None = None  # capture to the hub, of the newest measurement
     sigma_mm: float | None = None  # the worst axis of its newest pair's covariance
+    # pair -> (smaller marker side px, worst-axis sigma m, roll deg, hub clock) of its newest
+    pairs: dict[str, tuple[float, float, float, float]] = field(default_factory=dict)
 
 
 @dataclass
@@ -108,6 +111,7 @@ class Hub:
         self.session_id, self.resumed = open_session(self.db, self.site_id, new=new_session)
         self.started_s = float(self.db["sessions"].get(self.session_id)["started_s"])
         self.monitored = {p.cone for p in site.pairs}
+        self.cone_of = {p.id: p.cone for p in site.pairs}
         self.site_info = site_summary(site, self.db)
         self.recorder = Recorder(self.db, self.session_id)
         self.tracker = ConeTracker(site)
@@ -165,7 +169,13 @@ class Hub:
         cy = sum(c.y_m for c in site.cones) / len(site.cones)
         self.reach_m = max(math.hypot(c.x_m - cx, c.y_m - cy) for c in site.cones)
         self.min_tolerance_m = min(c.tolerance_m for c in site.cones)
+        self.watched = {  # camera -> its pairs with their jacket and topside marker ids
+            c.id: [(p.id, p.jacket_ids, p.topside_ids) for p in map(site.pair, c.pairs)]
+            for c in site.cameras
+        }
+        self.rejections: dict[str, deque] = {c: deque() for c in self.monitored}
         self.opened_s = time.time()
+        self._last_calibrations_s = self.opened_s
         self._last_alarms_s = 0.0
         self._last_alarm_publish_s = 0.0
         now = time.time()
@@ -278,6 +288,9 @@ class Hub:
             if sigmas:
                 view.sigma_mm = math.sqrt(max(sigmas)) * 1000.0
             for m in protocol.measurements(msg):
+                sigma_m = math.sqrt(max(float(np.linalg.eigvalsh(m.cov_m2).max()), 0.0))
+                side_px = min(m.jacket_px, m.topside_px)
+                view.pairs[m.pair] = (side_px, sigma_m, m.roll_deg, received_s)
                 self.recorder.pair(m, seq, received_s)
                 handover = self.handovers.seen(m.pair, m.camera, m.t_s)
                 if handover is not None:
@@ -419,7 +432,9 @@ class Hub:
                     )
                 states = []
             for state in states:
-                self.latest[state.cone] = (state, time.time())
+                self.latest[state.cone] = (state, now)
+                if state.rejected and state.cone in self.rejections:
+                    self.rejections[state.cone].append((now, state.rejected))
                 out.append(state)
                 self.recorder.cone(state)
                 self._publish("cone", state.cone, cone_body(state))
@@ -432,21 +447,41 @@ class Hub:
     def conditions(self, now: float) -> list[rules.Condition]:
         """Every alarm rule over what the hub knows now."""
         uptime = now - self.opened_s
-        out = []
+        tolerance = {c.name: c.tolerance_m for c in self.site.cones}
+        if now - self._last_calibrations_s > DISK_EVERY_S:  # one stored meanwhile clears it
+            self._last_calibrations_s = now
+            self.site_info["calibrations"] = stored_calibrations(self.site, self.db)
+        out = rules.calibration_conditions(self.site_info["calibrations"])
         for name, view in self.cameras.items():
             silent = None if view.last_heartbeat_s is None else now - view.last_heartbeat_s
             out += rules.camera_conditions(name, view.health, view.lost, silent, uptime)
             recent = {i for i, t in view.unknown_ids.items() if now - t <= IDS_RECENT_S}
             twice = {i for i, t in view.duplicate_ids.items() if now - t <= IDS_RECENT_S}
             out += rules.id_conditions(name, recent, twice)
+            out += rules.image_conditions(name, view.health)
+            if not view.lost:
+                out += rules.pair_conditions(name, view.health, self.watched.get(name, []))
+            for pair, (side_px, sigma_m, roll_deg, seen_s) in sorted(view.pairs.items()):
+                if now - seen_s > LIVE_S or view.lost:
+                    continue
+                tol = tolerance.get(self.cone_of.get(pair, ""), 0.15)
+                out += rules.marker_size_conditions(name, pair, side_px, sigma_m, tol)
+                out += rules.rotation_conditions(name, pair, roll_deg)
         for name, view in self.cameras.items():
             skew = min(view.skews) if len(view.skews) >= 5 else None  # the least delayed
             out += rules.host_conditions(name, skew, view.restarted_s, now)
-        tolerance = {c.name: c.tolerance_m for c in self.site.cones}
         for cone in sorted(self.monitored):
             state, seen = self.latest.get(cone, (None, None))
             age = None if seen is None else now - seen
             out += rules.cone_conditions(cone, state, age, tolerance.get(cone, 0.15), uptime)
+            recent = self.rejections[cone]
+            while recent and now - recent[0][0] > rules.JUMP_WINDOW_S:
+                recent.popleft()
+            counts: dict[str, int] = {}
+            for _, cams in recent:
+                for cam in cams:
+                    counts[cam] = counts.get(cam, 0) + 1
+            out += rules.jump_conditions(cone, counts)
         out += rules.system_conditions(self.store_error, self.recorder.dropped)
         out += drone_conditions(self.drones, now)
         if now - self._last_disk_s > DISK_EVERY_S:
@@ -596,14 +631,7 @@ def site_summary(site: Site, db) -> dict:
     """What a console needs of the site: the cones' geometry, the pairs and who watches them,
     the cameras and the age and size of their stored calibrations (the readiness check)."""
     monitored = {p.cone for p in site.pairs}
-    calibrations = {}
-    for cam in site.cameras:
-        cal = latest_calibration(db, cam.id)
-        calibrations[cam.id] = None if cal is None else {
-            "calibrated_at": cal.calibrated_at,
-            "width_px": cal.width_px,
-            "height_px": cal.height_px,
-        }  # fmt: skip
+    calibrations = stored_calibrations(site, db)
     return {
         "site": site.name,
         "cones": [
@@ -619,6 +647,19 @@ def site_summary(site: Site, db) -> dict:
         "cameras": [c.id for c in site.cameras],
         "calibrations": calibrations,
     }  # fmt: skip
+
+
+def stored_calibrations(site: Site, db) -> dict[str, dict | None]:
+    """Each camera's newest stored calibration (its date and size), None for one without."""
+    out: dict[str, dict | None] = {}
+    for cam in site.cameras:
+        cal = latest_calibration(db, cam.id)
+        out[cam.id] = None if cal is None else {
+            "calibrated_at": cal.calibrated_at,
+            "width_px": cal.width_px,
+            "height_px": cal.height_px,
+        }  # fmt: skip
+    return out
 
 
 def control_for(publish: str) -> str | None:

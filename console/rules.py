@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from console.alarms import HIGH, LOW, MEDIUM, Condition
+from console.alarms import HIGH, INFO, LOW, MEDIUM, Condition
 
 MIN_RATE_HZ = 10.0  # thesis Table 2.1: at least 10 Hz
 LOWER_WATCH_M = 1.0  # clearance under which a cone outside its tolerance means DO NOT LOWER
@@ -19,6 +19,17 @@ SKEW_WARN_S = 0.2  # a camera host's clock this far from the hub's spoils the fu
 RESTART_SHOWN_S = 60.0  # a worker restart stays an alarm this long (then it is in the events)
 DISK_MIN_BYTES = 1 << 30  # under 1 GiB free, or under 5 % of the disk
 DISK_MIN_FRACTION = 0.05
+# The heartbeat's image statistics (worker/health.py image_stats), thresholds measured on the
+# simulator's frames (docs/alarms.md): "poor" raises only while a marker or pair the camera
+# should see is not decoded, "far" raises alone.
+DARK_POOR, DARK_FAR = 30.0, 10.0  # mean brightness, 0-255 (clean 82-105; low light 1.0: 6-8)
+SATURATED_POOR, SATURATED_FAR = 0.10, 0.40  # fraction clipped white (clean 0; glare 0.10-0.18)
+CONTRAST_POOR, CONTRAST_FAR = 30.0, 12.0  # 5-95 % grey spread (clean 150-163; fog 0.95: 8)
+SHARP_POOR, SHARP_FAR = 0.48, 0.12  # Laplacian / grey std (clean 0.58-0.85; defocus 14: 0.05)
+MIN_DECODE_PX = 24.0  # 8 modules of ARUCO_MIP_36h12 at 3 px each (as console/check.py)
+ROTATED_DEG = 5.0  # a topside target turned this far in its plane against the jacket's
+JUMP_EPOCHS = 3  # a camera left out of its cone this many times within JUMP_WINDOW_S
+JUMP_WINDOW_S = 2.0
 
 
 def camera_conditions(
@@ -266,5 +277,157 @@ def heading_conditions(
             f"heading {heading_deg:+.2f}° beyond ±{allowed_deg:.2f}°: the corner cones miss",
             "turn the topside (crane slew / DP heading) before lowering further", "topside",
             on_delay_s=0.5, off_delay_s=1.0,
+        )
+    ]  # fmt: skip
+
+
+def image_conditions(camera: str, health: dict | None) -> list[Condition]:
+    """A camera's image too dark, too bright, too flat (fog) or too blurred to decode markers:
+    from the heartbeat's image statistics, raised at the "poor" thresholds only while a marker
+    it should see is unseen or a pair it should measure is not, at the "far" ones alone; one
+    finding per camera, the first cause in that order (a dark frame is flat too)."""
+    if not health or health.get("state") != "live":
+        return []
+    seen = set(health.get("markers_seen") or [])
+    short = any(m not in seen for m in health.get("markers_expected") or [])
+    measured = health.get("pairs_measured")
+    short = short or (isinstance(measured, list) and not measured and bool(seen))
+
+    def num(key: str) -> float | None:
+        v = health.get(key)
+        return float(v) if isinstance(v, int | float) and math.isfinite(v) else None
+
+    b, sat, con, sharp = (num(k) for k in ("brightness", "saturated", "contrast", "sharpness"))
+    found = None
+    if b is not None and (b < DARK_FAR or (short and b < DARK_POOR)):
+        found = (
+            "dark", f"too dark to decode markers (brightness {b:.0f} of 255)",
+            "open the iris or raise the exposure/gain, or light the markers (floodlights)",
+        )  # fmt: skip
+    elif sat is not None and (sat > SATURATED_FAR or (short and sat > SATURATED_POOR)):
+        found = (
+            "bright", f"too bright to decode markers ({sat * 100:.0f} % of the image clipped)",
+            "close the iris or lower the exposure; turn the camera off the sun or a floodlight",
+        )  # fmt: skip
+    elif con is not None and (con < CONTRAST_FAR or (short and con < CONTRAST_POOR)):
+        found = (
+            "flat", f"contrast too low to decode markers (spread {con:.0f} of 255: fog, spray?)",
+            "clean the lens; in fog use the other camera and the crew's eyes until it lifts",
+        )  # fmt: skip
+    elif sharp is not None and (sharp < SHARP_FAR or (short and sharp < SHARP_POOR)):
+        found = (
+            "blurred", f"too blurred to decode markers (sharpness {sharp:.2f})",
+            "refocus the lens, clean it, or shorten the exposure (shake, moving plates)",
+        )  # fmt: skip
+    if found is None:
+        return []
+    kind, text, action = found
+    return [
+        Condition(
+            f"image-{kind}.{camera}", MEDIUM, f"camera {camera}: {text}", action, camera,
+            on_delay_s=1.5, off_delay_s=3.0,
+        )
+    ]  # fmt: skip
+
+
+def calibration_conditions(calibrations: dict[str, dict | None]) -> list[Condition]:
+    """A camera of the site without a calibration (none named in the site file, none stored):
+    its worker cannot measure."""
+    return [
+        Condition(
+            f"calibration-missing.{camera}", HIGH, f"camera {camera}: no calibration",
+            f"calibrate it (topside calibrate --camera {camera} IMAGES...) and name the file "
+            "in the site file; without one its worker does not start", camera,
+        )
+        for camera, calibration in sorted(calibrations.items())
+        if calibration is None
+    ]  # fmt: skip
+
+
+def pair_conditions(
+    camera: str, health: dict | None, pairs: list[tuple[str, tuple[int, ...], tuple[int, ...]]]
+) -> list[Condition]:
+    """A pair the camera watches (id, jacket ids, topside ids) whose markers are in view but
+    that it does not measure: only one of its targets seen, or both seen and no measurement."""
+    if not health or health.get("state") != "live" or "pairs_measured" not in health:
+        return []
+    seen = set(health.get("markers_seen") or [])
+    measured = set(health.get("pairs_measured") or [])
+    out = []
+    for pair, jacket, topside in pairs:
+        j, t = [i for i in jacket if i in seen], [i for i in topside if i in seen]
+        if pair in measured or not (j or t):
+            continue
+        if j and t:
+            what = "both its targets in view but not measured (an id seen twice?)"
+        elif j:
+            what = f"only its jacket marker {j[0]} in view"
+        else:
+            what = f"only its topside marker {t[0]} in view"
+        out.append(
+            Condition(
+                f"pair-unrecognised.{camera}.{pair}", MEDIUM,
+                f"camera {camera}: pair {pair} not recognised, {what}",
+                "look at the camera view: the other marker hidden, dirty, damaged or a wrong id",
+                camera, on_delay_s=1.0, off_delay_s=2.0,
+            )
+        )  # fmt: skip
+    return out
+
+
+def required_marker_px(side_px: float, sigma_m: float, tolerance_m: float) -> float:
+    """The marker side in px the tolerance needs, from a pair's side and its worst-axis sigma:
+    depth goes as z = f l / h_px (thesis eq. 4.1), so its error as z dh / h = f l dh / h_px^2,
+    and the side needed for sigma to be the tolerance is h_px sqrt(sigma / tolerance); never
+    under what decodes (MIN_DECODE_PX)."""
+    need = side_px * math.sqrt(max(sigma_m, 0.0) / max(tolerance_m, 1e-9))
+    return max(MIN_DECODE_PX, need)
+
+
+def marker_size_conditions(
+    camera: str, pair: str, side_px: float, sigma_m: float, tolerance_m: float
+) -> list[Condition]:
+    """A pair's smaller marker too small for the cone's tolerance from this camera alone."""
+    need = required_marker_px(side_px, sigma_m, tolerance_m)
+    if not (math.isfinite(side_px) and side_px < need):
+        return []
+    return [
+        Condition(
+            f"marker-small.{camera}.{pair}", LOW,
+            f"camera {camera}: pair {pair}'s markers {side_px:.0f} px, the "
+            f"{tolerance_m * 1000:.0f} mm tolerance needs {need:.0f} px",
+            "a longer lens or a camera closer (topside marker-size), or larger markers; the "
+            "other camera of the cone still gives its axes", camera,
+            on_delay_s=3.0, off_delay_s=5.0,
+        )
+    ]  # fmt: skip
+
+
+def rotation_conditions(camera: str, pair: str, roll_deg: float) -> list[Condition]:
+    """Information: a pair's topside target turned in its plane against the jacket target."""
+    if not math.isfinite(roll_deg) or abs(roll_deg) <= ROTATED_DEG:
+        return []
+    return [
+        Condition(
+            f"marker-rotated.{camera}.{pair}", INFO,
+            f"pair {pair}: topside marker turned {roll_deg:+.0f}° against the jacket marker",
+            "harmless for the offsets; note it, and check the mounting at the next chance",
+            camera, on_delay_s=2.0, off_delay_s=5.0,
+        )
+    ]  # fmt: skip
+
+
+def jump_conditions(cone: str, rejected: dict[str, int]) -> list[Condition]:
+    """A camera whose value of the cone jumped beyond what the topside can move (left out by
+    the tracker, console/cones.py) JUMP_EPOCHS times or more within JUMP_WINDOW_S."""
+    cams = sorted(c for c, n in rejected.items() if n >= JUMP_EPOCHS)
+    if not cams:
+        return []
+    return [
+        Condition(
+            f"cone-jump.{cone}", MEDIUM,
+            f"cone {cone}: {', '.join(cams)} jumped beyond physical motion, left out",
+            "compare the camera views: a marker knocked or moved, or a wrong pose", cone,
+            on_delay_s=0.0, off_delay_s=3.0,
         )
     ]  # fmt: skip
