@@ -47,6 +47,7 @@ log = logging.getLogger("topside.hub")
 DEFAULT_PUBLISH = "tcp://127.0.0.1:5600"
 ALARMS_EVERY_S = 0.25
 DISK_EVERY_S = 5.0
+DESCENT_S = 1.0  # a cone's descent: over this long
 IDS_RECENT_S = 1.5  # an unknown or duplicate id seen this recently is still in view
 MAX_REQUEST_BYTES = 4096
 LATENCY_S = 0.05  # wait at most this long past a capture time for the cameras of its epoch
@@ -174,6 +175,7 @@ class Hub:
             for c in site.cameras
         }
         self.rejections: dict[str, deque] = {c: deque() for c in self.monitored}
+        self.heights: dict[str, deque] = {c: deque() for c in self.monitored}  # (now, dz_m)
         self.opened_s = time.time()
         self._last_calibrations_s = self.opened_s
         self._last_alarms_s = 0.0
@@ -433,8 +435,10 @@ class Hub:
                 states = []
             for state in states:
                 self.latest[state.cone] = (state, now)
-                if state.rejected and state.cone in self.rejections:
-                    self.rejections[state.cone].append((now, state.rejected))
+                if state.cone in self.monitored:
+                    self.heights[state.cone].append((now, state.travel_m))
+                    if state.rejected:
+                        self.rejections[state.cone].append((now, state.rejected))
                 out.append(state)
                 self.recorder.cone(state)
                 self._publish("cone", state.cone, cone_body(state))
@@ -473,7 +477,8 @@ class Hub:
         for cone in sorted(self.monitored):
             state, seen = self.latest.get(cone, (None, None))
             age = None if seen is None else now - seen
-            out += rules.cone_conditions(cone, state, age, tolerance.get(cone, 0.15), uptime)
+            tol = tolerance.get(cone, 0.15)
+            out += rules.cone_conditions(cone, state, age, tol, uptime, self.descent_mps(cone, now))
             recent = self.rejections[cone]
             while recent and now - recent[0][0] > rules.JUMP_WINDOW_S:
                 recent.popleft()
@@ -499,6 +504,17 @@ class Hub:
             lowest = min(s.clearance_m for s in fresh)
             out += rules.heading_conditions(heading, self.reach_m, self.min_tolerance_m, lowest)
         return out
+
+    def descent_mps(self, cone: str, now: float) -> float | None:
+        """How fast a monitored cone came down over the last DESCENT_S; None with less than
+        half of that tracked."""
+        heights = self.heights[cone]
+        while heights and now - heights[0][0] > DESCENT_S:
+            heights.popleft()
+        if len(heights) < 2 or heights[-1][0] - heights[0][0] < DESCENT_S / 2:
+            return None
+        (t0, z0), (t1, z1) = heights[0], heights[-1]
+        return (z0 - z1) / (t1 - t0)
 
     def _handover(self, h, now: float) -> None:
         item = {"pair": h.pair, "from": h.from_camera, "to": h.to_camera, "t_s": h.first_s,

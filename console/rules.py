@@ -13,6 +13,8 @@ from console.alarms import HIGH, INFO, LOW, MEDIUM, Condition
 
 MIN_RATE_HZ = 10.0  # thesis Table 2.1: at least 10 Hz
 LOWER_WATCH_M = 1.0  # clearance under which a cone outside its tolerance means DO NOT LOWER
+LOWERING_MPS = 0.02  # ... while it comes down faster than this (crane or heave), or
+LOWER_ALWAYS_M = 0.25  # ... whatever it does below this clearance
 REPROJ_WARN_PX = 2.0  # a marker this far from its model: damaged, bent or dirty
 CONE_LOST_S = 1.0  # a monitored cone with no position for this long
 SKEW_WARN_S = 0.2  # a camera host's clock this far from the hub's spoils the fusion by time
@@ -142,8 +144,14 @@ def cone_conditions(
     age_s: float | None,
     tolerance_m: float,
     uptime_s: float,
+    descent_mps: float | None = None,
 ) -> list[Condition]:
-    """A monitored cone: lost, degraded, disputed, too uncertain, or not to be lowered."""
+    """A monitored cone: lost, degraded, disputed, too uncertain, or not to be lowered.
+
+    descent_mps: how fast the cone comes down (over the last second; None: not known). A cone
+    held at its height while the topside is moved over the jacket is not being lowered: DO NOT
+    LOWER is raised once it comes down, or below LOWER_ALWAYS_M, or when the descent is not
+    known."""
     if state is None or age_s is None or age_s > CONE_LOST_S:
         if uptime_s < 5.0:
             return []
@@ -185,7 +193,9 @@ def cone_conditions(
         )  # fmt: skip
     dx, dy = float(state.offset_m[0]), float(state.offset_m[1])
     horizontal = math.hypot(dx, dy)
-    if state.clearance_m < LOWER_WATCH_M and horizontal > tolerance_m and not state.entered:
+    coming_down = descent_mps is None or descent_mps > LOWERING_MPS
+    low = state.clearance_m < LOWER_ALWAYS_M or (state.clearance_m < LOWER_WATCH_M and coming_down)
+    if low and horizontal > tolerance_m and not state.entered:
         side = f"{abs(dx):.2f} m to {'port' if dx >= 0 else 'starboard'}"
         fore = f"{abs(dy):.2f} m {'astern' if dy >= 0 else 'ahead'}"
         out.append(

@@ -445,16 +445,7 @@ class Worker:
         t0 = time.perf_counter()
         try:
             result = self.measurer.measure(image, frame.t_s, frame.index)
-            body = {
-                "camera": self.config.camera.id,
-                "seq": self.meas_seq,
-                "frame": frame.index,
-                "t_s": frame.t_s,
-                "pairs": [pair_body(m) for m in result.pairs],
-                "unknown_ids": [int(i) for i in result.unknown_ids],
-                "foreign_ids": [int(i) for i in result.foreign_ids],
-                "duplicate_ids": [int(i) for i in result.duplicate_ids],
-            }
+            body = meas_body(self.config.camera.id, self.meas_seq, frame, result)
             frames = encode("meas", self.config.camera.id, body)
         except Exception as exc:  # a frame that breaks the measurement must not stop the rest
             text = f"frame {frame.index}: measure failed: {type(exc).__name__}: {exc}"
@@ -463,13 +454,7 @@ class Worker:
         self._send(sock, frames)
         self.meas_seq += 1
         proc_ms = 1000.0 * (time.perf_counter() - t0)
-        marker_px = {int(d.marker_id): marker_side_px(d.corners_px) for d in result.detections}
-        reproj = [float(m.reproj_px) for m in result.pairs]
-        pairs = tuple(m.pair for m in result.pairs)
-        now = time.monotonic()
-        self.health.record_frame(now, proc_ms, size, frame.t_s, marker_px, reproj, pairs)
-        if self.health.image_due(now):
-            self.health.record_image(now, image_stats(to_gray(image)))
+        record_measured(self.health, time.monotonic(), proc_ms, size, frame, result)
         if self.snap_due_s is None or frame.t_s >= self.snap_due_s:
             self._snapshot(sock, frame, result)
 
@@ -500,6 +485,33 @@ class Worker:
         self._send(sock, frames)
         self.snap_seq += 1
         self.health.record_snapshot(1000.0 * (time.perf_counter() - t0))
+
+
+def meas_body(camera: str, seq: int, frame: Frame, result) -> dict:
+    """The `meas.CAMERA` body of one frame's worker.measure.FrameResult."""
+    return {
+        "camera": camera,
+        "seq": seq,
+        "frame": frame.index,
+        "t_s": frame.t_s,
+        "pairs": [pair_body(m) for m in result.pairs],
+        "unknown_ids": [int(i) for i in result.unknown_ids],
+        "foreign_ids": [int(i) for i in result.foreign_ids],
+        "duplicate_ids": [int(i) for i in result.duplicate_ids],
+    }
+
+
+def record_measured(
+    health: Health, now_s: float, proc_ms: float, size, frame: Frame, result
+) -> None:
+    """What a measured frame tells the heartbeat: its markers, pairs and reprojection, and
+    (once a second) the image statistics of its grey frame."""
+    marker_px = {int(d.marker_id): marker_side_px(d.corners_px) for d in result.detections}
+    reproj = [float(m.reproj_px) for m in result.pairs]
+    pairs = tuple(m.pair for m in result.pairs)
+    health.record_frame(now_s, proc_ms, size, frame.t_s, marker_px, reproj, pairs)
+    if health.image_due(now_s):
+        health.record_image(now_s, image_stats(to_gray(frame.image)))
 
 
 # ---------------------------------------------------------------- command line
