@@ -47,6 +47,7 @@ log = logging.getLogger("topside.hub")
 DEFAULT_PUBLISH = "tcp://127.0.0.1:5600"
 ALARMS_EVERY_S = 0.25
 DISK_EVERY_S = 5.0
+CALIBRATIONS_EVERY_S = 2.0
 DESCENT_S = 1.0  # a cone's descent: over this long
 IDS_RECENT_S = 1.5  # an unknown or duplicate id seen this recently is still in view
 MAX_REQUEST_BYTES = 4096
@@ -452,10 +453,15 @@ class Hub:
         """Every alarm rule over what the hub knows now."""
         uptime = now - self.opened_s
         tolerance = {c.name: c.tolerance_m for c in self.site.cones}
-        if now - self._last_calibrations_s > DISK_EVERY_S:  # one stored meanwhile clears it
+        if now - self._last_calibrations_s > CALIBRATIONS_EVERY_S:  # one stored clears it
             self._last_calibrations_s = now
             self.site_info["calibrations"] = stored_calibrations(self.site, self.db)
-        out = rules.calibration_conditions(self.site_info["calibrations"])
+        reporting = {
+            name
+            for name, view in self.cameras.items()
+            if not view.lost and (view.health or {}).get("calib_size")
+        }
+        out = rules.calibration_conditions(self.site_info["calibrations"], reporting)
         for name, view in self.cameras.items():
             silent = None if view.last_heartbeat_s is None else now - view.last_heartbeat_s
             out += rules.camera_conditions(name, view.health, view.lost, silent, uptime)
@@ -506,15 +512,16 @@ class Hub:
         return out
 
     def descent_mps(self, cone: str, now: float) -> float | None:
-        """How fast a monitored cone came down over the last DESCENT_S; None with less than
+        """How fast a monitored cone came down over the last DESCENT_S (the slope of a line
+        through its heights, so one noisy epoch does not make a descent); None with less than
         half of that tracked."""
         heights = self.heights[cone]
         while heights and now - heights[0][0] > DESCENT_S:
             heights.popleft()
-        if len(heights) < 2 or heights[-1][0] - heights[0][0] < DESCENT_S / 2:
+        if len(heights) < 3 or heights[-1][0] - heights[0][0] < DESCENT_S / 2:
             return None
-        (t0, z0), (t1, z1) = heights[0], heights[-1]
-        return (z0 - z1) / (t1 - t0)
+        t, z = np.array(heights).T
+        return -float(np.polyfit(t - t[-1], z, 1)[0])  # the least-squares slope, down positive
 
     def _handover(self, h, now: float) -> None:
         item = {"pair": h.pair, "from": h.from_camera, "to": h.to_camera, "t_s": h.first_s,
@@ -746,6 +753,10 @@ def run_hub(site: Site, store, **kw) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    # A file-size limit (ulimit -f, systemd LimitFSIZE=) must fail the store's writes with
+    # EFBIG, which the recorder keeps rows through and the store-write alarm tells of, rather
+    # than kill the hub with SIGXFSZ.
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     seconds = kw.pop("seconds", None)
     hub = Hub(site, store, **kw)
     hub.run(stop, seconds=seconds)

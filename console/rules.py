@@ -13,7 +13,7 @@ from console.alarms import HIGH, INFO, LOW, MEDIUM, Condition
 
 MIN_RATE_HZ = 10.0  # thesis Table 2.1: at least 10 Hz
 LOWER_WATCH_M = 1.0  # clearance under which a cone outside its tolerance means DO NOT LOWER
-LOWERING_MPS = 0.02  # ... while it comes down faster than this (crane or heave), or
+LOWERING_MPS = 0.05  # ... while it comes down faster than this (crane or heave), or
 LOWER_ALWAYS_M = 0.25  # ... whatever it does below this clearance
 REPROJ_WARN_PX = 2.0  # a marker this far from its model: damaged, bent or dirty
 CONE_LOST_S = 1.0  # a monitored cone with no position for this long
@@ -148,10 +148,10 @@ def cone_conditions(
 ) -> list[Condition]:
     """A monitored cone: lost, degraded, disputed, too uncertain, or not to be lowered.
 
-    descent_mps: how fast the cone comes down (over the last second; None: not known). A cone
-    held at its height while the topside is moved over the jacket is not being lowered: DO NOT
-    LOWER is raised once it comes down, or below LOWER_ALWAYS_M, or when the descent is not
-    known."""
+    descent_mps: how fast the cone comes down (over the last second; None: not known yet, a
+    track younger than half a second). A cone held at its height while the topside is moved over
+    the jacket is not being lowered: DO NOT LOWER is raised once it comes down, and below
+    LOWER_ALWAYS_M whatever it does."""
     if state is None or age_s is None or age_s > CONE_LOST_S:
         if uptime_s < 5.0:
             return []
@@ -193,7 +193,7 @@ def cone_conditions(
         )  # fmt: skip
     dx, dy = float(state.offset_m[0]), float(state.offset_m[1])
     horizontal = math.hypot(dx, dy)
-    coming_down = descent_mps is None or descent_mps > LOWERING_MPS
+    coming_down = descent_mps is not None and descent_mps > LOWERING_MPS
     low = state.clearance_m < LOWER_ALWAYS_M or (state.clearance_m < LOWER_WATCH_M and coming_down)
     if low and horizontal > tolerance_m and not state.entered:
         side = f"{abs(dx):.2f} m to {'port' if dx >= 0 else 'starboard'}"
@@ -340,9 +340,12 @@ def image_conditions(camera: str, health: dict | None) -> list[Condition]:
     ]  # fmt: skip
 
 
-def calibration_conditions(calibrations: dict[str, dict | None]) -> list[Condition]:
-    """A camera of the site without a calibration (none named in the site file, none stored):
-    its worker cannot measure."""
+def calibration_conditions(
+    calibrations: dict[str, dict | None], reporting: set[str]
+) -> list[Condition]:
+    """A camera of the site without a calibration: none stored (the site file names none, or
+    a file the hub's host does not have) and no worker of it reporting one in its heartbeat
+    (a worker on another host reads its own file; without one it does not start)."""
     return [
         Condition(
             f"calibration-missing.{camera}", HIGH, f"camera {camera}: no calibration",
@@ -350,7 +353,7 @@ def calibration_conditions(calibrations: dict[str, dict | None]) -> list[Conditi
             "in the site file; without one its worker does not start", camera,
         )
         for camera, calibration in sorted(calibrations.items())
-        if calibration is None
+        if calibration is None and camera not in reporting
     ]  # fmt: skip
 
 

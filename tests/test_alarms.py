@@ -81,10 +81,15 @@ def _state(dx, dy, dz, quality="fused", sigma=0.005):
 
 
 def test_do_not_lower_names_the_cone_and_the_offset():
-    found = cone_conditions("B", _state(0.31, 0.0, 1.5), 0.1, 0.15, 60.0)
+    found = cone_conditions("B", _state(0.31, 0.0, 1.5), 0.1, 0.15, 60.0, 0.1)
     assert [c.text for c in found] == ["DO NOT LOWER: cone B 0.31 m to port, 0.00 m astern"]
-    assert cone_conditions("B", _state(0.31, 0.0, 2.5), 0.1, 0.15, 60.0) == []  # high enough
-    assert cone_conditions("B", _state(0.05, 0.0, 1.5), 0.1, 0.15, 60.0) == []  # inside
+    assert cone_conditions("B", _state(0.31, 0.0, 2.5), 0.1, 0.15, 60.0, 0.1) == []  # high
+    assert cone_conditions("B", _state(0.05, 0.0, 1.5), 0.1, 0.15, 60.0, 0.1) == []  # inside
+    # moved over the jacket at its height, or its descent not known yet: not being lowered
+    assert cone_conditions("B", _state(0.31, 0.0, 1.5), 0.1, 0.15, 60.0, 0.005) == []
+    assert cone_conditions("B", _state(0.31, 0.0, 1.5), 0.1, 0.15, 60.0, None) == []
+    # ... but 0.2 m above the bucket a cone outside the tolerance is stopped whatever it does
+    assert len(cone_conditions("B", _state(0.31, 0.0, 1.2), 0.1, 0.15, 60.0, -0.05)) == 1
 
 
 def test_cone_lost_degraded_disputed_and_too_uncertain():

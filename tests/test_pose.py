@@ -162,10 +162,14 @@ def turned(R: np.ndarray, deg: float) -> np.ndarray:
     return R @ np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
 
 
-@pytest.mark.parametrize(("turn_deg", "falls_back"), [(90.0, False), (180.0, False), (3.0, True)])
+@pytest.mark.parametrize(
+    ("turn_deg", "falls_back"), [(90.0, False), (180.0, False), (3.0, True), (25.0, True)]
+)
 def test_a_topside_marker_mounted_turned_or_askew(turn_deg, falls_back):
-    """A marker mounted a quarter or half turn round is harmless (thesis Table 4.10); one a few
-    degrees askew is not parallel to its jacket marker, and the separate poses take over."""
+    """A marker mounted a quarter or half turn round is harmless (thesis Table 4.10); one askew
+    does not fit the quarter-turn joint solve, and the separate poses take over, their
+    candidates picked by a joint fit with the turn free (on small markers the mirrored ones put
+    the offset a metre out: tests/test_fault_alarms.py)."""
     rng = np.random.default_rng(int(turn_deg))
     R = facing_camera(10.0)
     t_w = np.array([0.0, 1.25, 10.0])

@@ -38,6 +38,11 @@ CORNER_SIGMA_FLOOR_PX = 0.05
 # RIVAL_ANGLE_DEG away) costs this many times more (sum of squares, the floor for the best).
 JOINT_COST_RATIO_CLEAR = 4.0
 RIVAL_ANGLE_DEG = 2.0
+# A topside target turned in its plane this far from a whole quarter turn is mounted askew: when
+# the quarter-turn fit finds the planes not parallel, a joint fit with the turn as a tenth
+# unknown (a plate turned on its mounting is still parallel) picks the orientation of the
+# separate poses.
+ASKEW_DEG = 2.0
 # Markers that are not parallel (a topside tilted against the jacket, a plate bent) fit the joint
 # model far worse than two separate poses: then the separate poses are used.
 NOT_PARALLEL_FACTOR = 2.0
@@ -353,24 +358,89 @@ def solve_pair_joint(
     `resolved` says whether the best orientation beat every mirrored rival clearly; when it did
     not, the rival nearest to prior_normal is taken. Targets that are not parallel (the fit is
     far worse than two separate poses: a bent plate, a marker mounted askew) fall back to the
-    separate solution.
+    separate solution; for one turned by other than quarter turns (mounted askew) a joint fit
+    with the turn as a tenth unknown picks which candidates the separate poses take.
     """
     roll_deg = _in_plane_deg(jacket.pose.R, topside.pose.R)
-    turn = yaw_matrix(90.0 * round(roll_deg / 90.0))  # about the marker's own normal (z)
+    quarter_deg = 90.0 * round(roll_deg / 90.0)
+    fit = _joint_fit(jacket, topside, quarter_deg, K, dist, prior_normal, iterations)
+    if not fit.parallel and abs(roll_deg - quarter_deg) > ASKEW_DEG:
+        # Mounted askew: the fit with the turn free picks each target's orientation (their
+        # mirrored candidates would put a small pair's offset a metre out), the separate poses
+        # then give the offset (the free turn costs the joint fit its edge in-plane).
+        fit = _joint_fit(jacket, topside, roll_deg, K, dist, prior_normal, iterations, True)
+        fit = replace(fit, parallel=False)
+    if not fit.parallel:
+        w, s = fit.separate
+        separate = solve_pair_separate(w, s, K, dist)
+        return replace(separate, roll_deg=roll_deg, resolved=fit.resolved)
+    cost, x, J = fit.solution
+    n_res = J.shape[0]
+    rms_px = float(np.sqrt(cost / n_res))
+    R_CW = cv2.Rodrigues(x[:3])[0]
+    resolved = fit.resolved
+    cov = corner_sigma_px(rms_px, n_res, J.shape[1]) ** 2 * np.linalg.pinv(J.T @ J)
+    return PairSolution(
+        x[6:9].copy(),
+        cov[6:9, 6:9],
+        rms_px,
+        R_CW,
+        x[3:6].copy(),
+        resolved=resolved,
+        roll_deg=roll_deg,
+        joint=True,
+    )
+
+
+@dataclass(frozen=True)
+class _JointFit:
+    solution: tuple  # (cost, x, J) of the orientation picked
+    resolved: bool
+    parallel: bool  # the fit is not far worse than two separate poses
+    separate: tuple  # (jacket, topside) with the candidates nearest to the joint orientation
+
+
+def _joint_fit(
+    jacket: MarkerPose,
+    topside: MarkerPose,
+    turn_deg: float,
+    K: np.ndarray,
+    dist: np.ndarray,
+    prior_normal: np.ndarray | None,
+    iterations: int,
+    free_turn: bool = False,
+) -> _JointFit:
+    """solve_pair_joint's fit with the topside target turned turn_deg in its plane; with
+    free_turn that turn is a tenth unknown (x[9], rad from turn_deg), started at turn_deg."""
+    turn = yaw_matrix(turn_deg)  # about the marker's own normal (z)
     obj_w = jacket.obj_m
-    obj_s = topside.obj_m @ turn.T
     img = np.concatenate([jacket.corners_px, topside.corners_px]).reshape(-1)
     n_res, first_s = len(img), 2 * len(obj_w)  # residuals; the first of the topside's
+    eps_rad = 1e-6
 
     def residual_and_jacobian(x: np.ndarray):
         rvec, tvec, d = x[:3], x[3:6], x[6:9]
+        deg = turn_deg + (math.degrees(x[9]) if free_turn else 0.0)
+        T = yaw_matrix(deg)
+        obj_s = topside.obj_m @ T.T
         proj, J6 = _project(np.concatenate([obj_w, obj_s + d]), rvec, tvec, K, dist)
         R = cv2.Rodrigues(rvec)[0]
         Jd = np.zeros((n_res, 3))
         Jd[first_s:] = J6[first_s:, 3:6] @ R
-        return proj - img, np.hstack([J6, Jd])
+        columns = [J6, Jd]
+        if free_turn:
+            step = math.degrees(eps_rad)
+            dT = (yaw_matrix(deg + step) - yaw_matrix(deg - step)) / (2 * eps_rad)
+            moved = (topside.obj_m @ dT.T) @ R.T  # d(point)/d(turn), per topside corner
+            J_pts = J6[first_s:, 3:6].reshape(-1, 2, 3)
+            Jt = np.zeros((n_res, 1))
+            Jt[first_s:, 0] = np.einsum("nij,nj->ni", J_pts, moved).reshape(-1)
+            columns.append(Jt)
+        return proj - img, np.hstack(columns)
 
     starts = _joint_starts(jacket, topside, turn)
+    if free_turn:
+        starts = [np.append(x, 0.0) for x in starts]
     solutions = sorted(
         (_levenberg_marquardt(x, residual_and_jacobian, iterations) for x in starts),
         key=lambda s: s[0],
@@ -390,22 +460,11 @@ def solve_pair_joint(
         limit = JOINT_COST_RATIO_CLEAR * max(best_cost, floor)
         close = [i for i, s in enumerate(solutions) if s[0] <= limit]
         pick = max(close, key=lambda i: float(normals[i] @ prior_normal))
-    cost, x, J = solutions[pick]
+    cost, x, _ = solutions[pick]
     rms_px = float(np.sqrt(cost / n_res))
     R_CW = cv2.Rodrigues(x[:3])[0]
     # The separate poses, each target's candidate taken nearest to the joint orientation; their
     # full solution (a numeric Jacobian for its covariance) only when they are used.
     w, s = _nearest(jacket, R_CW[:, 2]), _nearest(topside, R_CW[:, 2])
-    if rms_px > NOT_PARALLEL_FACTOR * _separate_rms_px(w, s) + NOT_PARALLEL_MARGIN_PX:
-        return replace(solve_pair_separate(w, s, K, dist), roll_deg=roll_deg, resolved=resolved)
-    cov = corner_sigma_px(rms_px, n_res, 9) ** 2 * np.linalg.pinv(J.T @ J)
-    return PairSolution(
-        x[6:9].copy(),
-        cov[6:9, 6:9],
-        rms_px,
-        R_CW,
-        x[3:6].copy(),
-        resolved=resolved,
-        roll_deg=roll_deg,
-        joint=True,
-    )
+    parallel = rms_px <= NOT_PARALLEL_FACTOR * _separate_rms_px(w, s) + NOT_PARALLEL_MARGIN_PX
+    return _JointFit(solutions[pick], resolved, parallel, (w, s))

@@ -7,7 +7,7 @@ A live worker (worker/run.py) opens a LiveSource from the camera's site-file URI
 - `file:PATH` (relative to the site file): a video at its real rate, or `?rate=fast`;
 - `rtsp://`, `rtmp://`, `http(s)://`: a stream through FFmpeg;
 - `sim://SCENARIO?model=thesis&fps=30&seed=0`: the simulator, rendering live; with
-  `&fault=fog:0.9&fault_from_s=3&fault_to_s=8` a fault for a while (worker/sim/faults.py).
+  `&fault=fog:0.95&fault_from_s=3&fault_to_s=8` a fault for a while (worker/sim/faults.py).
 
 A LiveSource's read() blocks until the next frame and stamps it with time.time() at capture;
 it raises SourceError when the source is lost (the worker reopens it with back-off) and
@@ -339,7 +339,7 @@ class SimSource:
 
     def open(self) -> None:
         from worker.sim.bundle import scenario_renderer
-        from worker.sim.faults import FaultError, FaultyCamera, parse_fault
+        from worker.sim.faults import FaultError, FaultyCamera, parse_faults
         from worker.sim.scenarios import CAMERA_MODELS, SCENARIOS
 
         where = f"sim://{self.scenario}"
@@ -378,13 +378,13 @@ class SimSource:
                 permanent=True,
             )
         try:
-            fault = parse_fault(self.options)
+            faults = parse_faults(self.options)
         except FaultError as exc:
             raise SourceError(f"{where}: {exc}", permanent=True) from None
         motion = spec.motion()
         self.duration_s = motion.duration_s
         self.renderer = scenario_renderer(spec, cam, motion, model, seed)
-        self.faulty = None if fault is None else FaultyCamera(fault, self.renderer)
+        self.faulty = FaultyCamera(faults, self.renderer) if faults else None
 
     def read(self) -> tuple[float, np.ndarray | None]:
         """The next frame: with ?epoch=UNIX_S every worker of a scene shares one clock (the

@@ -884,6 +884,8 @@ CAMERA_MODELS: dict[str, CameraModel] = {
     "thesis": CameraModel("thesis", *THESIS_SIZE_PX, K=THESIS_K),
     # The HD lenses on a 960x540 sensor: four live simulated cameras fit on a 2-core box.
     "half": CameraModel("half", 960, 540, dist=HD_DIST),
+    # ... and on 640x360: live tests with several simulated cameras and faults.
+    "small": CameraModel("small", 640, 360, dist=HD_DIST),
 }
 
 
