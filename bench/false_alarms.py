@@ -13,7 +13,8 @@ for the wall clock, so a 45 s scene takes what its frames cost to render and mea
 Run from the checkout: `.venv/bin/python bench/false_alarms.py` (--jobs 2: about 10 minutes on
 two idle cores at the default 15 fps and the half camera model, the HD lenses at 960x540; each
 scenario for its whole procedure, capped at --max-s). Prints one row per scenario (scenario,
-minutes run, alarms raised by id) and writes the table to bench/results/false_alarms-<git short hash>.txt (--out elsewhere).
+minutes run, alarms raised by id) and writes the table to
+bench/results/false_alarms-<git short hash>.txt (--out elsewhere).
 """
 
 from __future__ import annotations
