@@ -49,6 +49,7 @@ ALARMS_EVERY_S = 0.25
 DISK_EVERY_S = 5.0
 CALIBRATIONS_EVERY_S = 2.0
 DESCENT_S = 1.0  # a cone's descent: over this long
+DESCENT_SIGMAS = 3.0
 IDS_RECENT_S = 1.5  # an unknown or duplicate id seen this recently is still in view
 MAX_REQUEST_BYTES = 4096
 LATENCY_S = 0.05  # wait at most this long past a capture time for the cameras of its epoch
@@ -512,16 +513,21 @@ class Hub:
         return out
 
     def descent_mps(self, cone: str, now: float) -> float | None:
-        """How fast a monitored cone came down over the last DESCENT_S (the slope of a line
-        through its heights, so one noisy epoch does not make a descent); None with less than
-        half of that tracked."""
+        """How fast a monitored cone surely came down over the last DESCENT_S: the slope of a
+        line through its heights less three of its standard errors, so a noisy cone (one
+        camera on small markers, values held and reset) does not make a descent; None with
+        less than half of that tracked."""
         heights = self.heights[cone]
         while heights and now - heights[0][0] > DESCENT_S:
             heights.popleft()
         if len(heights) < 3 or heights[-1][0] - heights[0][0] < DESCENT_S / 2:
             return None
         t, z = np.array(heights).T
-        return -float(np.polyfit(t - t[-1], z, 1)[0])  # the least-squares slope, down positive
+        (slope, _), cov = np.polyfit(t - t[-1], z, 1, cov="unscaled")
+        dof = max(len(t) - 2, 1)
+        scatter = float(np.sum((z - np.polyval((slope, _), t - t[-1])) ** 2)) / dof
+        sigma = math.sqrt(max(float(cov[0, 0]) * scatter, 0.0))
+        return -float(slope) - DESCENT_SIGMAS * sigma  # surely coming down at least this fast
 
     def _handover(self, h, now: float) -> None:
         item = {"pair": h.pair, "from": h.from_camera, "to": h.to_camera, "t_s": h.first_s,

@@ -287,10 +287,10 @@ def open_store(path: str | os.PathLike | None = None) -> sqlite_utils.Database:
         with contextlib.suppress(FileExistsError):  # another process made it first
             os.close(private_file(p))
     db = sqlite_utils.Database(p)
+    db.execute("PRAGMA busy_timeout=5000")  # first: a hub recording holds the lock at times
     db.execute("PRAGMA journal_mode=WAL")
     db.execute("PRAGMA synchronous=NORMAL")
     db.execute("PRAGMA foreign_keys=ON")
-    db.execute("PRAGMA busy_timeout=5000")
     migrations.apply(db)
     return db
 

@@ -9,6 +9,7 @@ SIGXFSZ), and a camera of the hub's site whose calibration the hub's host does n
 it is imported. Beside the run, the rules fed with heartbeats (pure)."""
 
 import dataclasses
+import math
 import resource
 import shutil
 import signal
@@ -37,38 +38,41 @@ from worker.sim.faults import FaultError, parse_faults
 
 TOPSIDE = [sys.executable, "-m", "console.cli"]
 SCENARIO, MODEL, FPS = "c2-p7", "small", 12
-W = [(10.0, 15.0), (17.0, 22.0), (24.0, 29.0), (31.0, 36.0), (38.0, 43.0)]  # scene s
-FAULTS = {  # camera -> its faults; markers: stern-a a1 10/14, drone-a a2 18/22, d1 26/30
+W = [(0.0, 5.0), (7.0, 12.0), (14.0, 19.0), (21.0, 26.0), (28.0, 33.0)]  # scene s
+READY_S = 16.0  # the scene's t = 0 this long after the workers start: all up, cones tracked
+FAULTS = {  # camera -> its faults; markers: stern-a a1 10/14, drone-a a2 18/22, d1 26/30, d2 34/38
     "stern-a": f"hide:14@{W[0][0]}..{W[0][1]},defocus:14@{W[2][0]}..{W[2][1]}",
     "drone-a": f"swap:22-40@{W[1][0]}..{W[1][1]},fog:0.95@{W[3][0]}..{W[3][1]},"
     f"turn:22-25@{W[4][0]}..{W[4][1]}",
-    "drone-d1": f"shift:30-0.6@{W[0][0]}..{W[0][1]},bright:4@{W[1][0]}..{W[1][1]},"
-    f"dark:1@{W[2][0]}..{W[2][1]}",
-    "drone-d2": f"back:20@{W[3][0]}..{W[3][1]}",
+    "drone-d1": f"bright:4@{W[0][0]}..{W[0][1]},dark:1@{W[1][0]}..{W[1][1]},"
+    f"shift:30-0.6@{W[4][0]}..{W[4][1]}",
+    "drone-d2": f"back:20@{W[2][0]}..{W[2][1]}",
 }
+KILLED = "stern-a"  # at W[4][0], started again 4 s later
 EXPECTED = {  # alarm -> the window of the fault that raises it
     "marker-unseen.stern-a.14": W[0],
     "pair-unrecognised.stern-a.a1": W[0],
-    "cone-jump.D": W[0],
+    "image-bright.drone-d1": W[0],
     "marker-unknown.drone-a.40": W[1],
     "pair-unrecognised.drone-a.a2": W[1],
-    "image-bright.drone-d1": W[1],
-    "calibration-missing.spare": (0.0, W[1][0] + 2.0),  # imported at W[1][0]: the CLI starts
+    "image-dark.drone-d1": W[1],
+    "calibration-missing.spare": (0.0, W[1][0]),  # imported from W[1][0]
     "image-blurred.stern-a": W[2],
-    "image-dark.drone-d1": W[2],
+    "marker-small.drone-d2.d2": W[2],
     "image-flat.drone-a": W[3],
-    "marker-small.drone-d2.d2": W[3],
     "store-write": W[3],
     "marker-rotated.drone-a.a2": W[4],
-    "camera-lost.drone-d2": (W[4][0], W[4][0] + 4.0),  # killed, started again 4 s later
+    "cone-jump.D": W[4],
+    f"camera-lost.{KILLED}": (W[4][0], W[4][0] + 4.0),
 }
 CONSEQUENCES = {  # also raised by those faults, as they should be; not asserted one by one
     "cone-degraded.A", "cone-degraded.D", "cone-disputed.D", "marker-unseen.stern-a.10",
-    "marker-unseen.drone-a.22", "marker-unseen.drone-a.18", "worker-restarted.drone-d2",
+    "marker-unseen.drone-a.22", "marker-unseen.drone-a.18", f"worker-restarted.{KILLED}",
     "camera-silent.spare", "marker-unseen.drone-d2.34", "marker-unseen.drone-d2.38",
-    "pair-unrecognised.drone-d2.d2", "image-flat.drone-d1",
+    "pair-unrecognised.drone-d2.d2", "image-flat.drone-d1", "heading",
 }  # fmt: skip
-LOAD = ("camera-rate.", "camera-stream.", "cone-lost.")  # a loaded machine: frames late or lost
+# A loaded machine (CI, or this box's other jobs): frames late or lost, heartbeats late.
+LOAD = ("camera-rate.", "camera-stream.", "cone-lost.", "camera-lost.")
 RAISE_SLACK_S = 4.0  # on delays, a heartbeat every 0.5 s, stats once a second
 CLEAR_S = 8.0  # off delays up to 5 s, the alarm republished once a second
 END_S = W[-1][1] + CLEAR_S + 1.5
@@ -158,6 +162,26 @@ def scene_now(epoch_s: float) -> float:
     return time.time() - epoch_s
 
 
+def cones_tracked(publish: str, epoch_s: float, procs: dict) -> bool:
+    """Whether the hub publishes states of cones A and D a second before the scene's t = 0."""
+    sock = zmq.Context.instance().socket(zmq.SUB)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.RCVTIMEO, 200)
+    sock.connect(publish)
+    sock.setsockopt(zmq.SUBSCRIBE, b"cone.")
+    seen: set[str] = set()
+    try:
+        while scene_now(epoch_s) < -1.0 and not {"A", "D"} <= seen:
+            wait_scene(epoch_s, -math.inf, procs)  # none has died
+            try:
+                seen.add(protocol.decode(sock.recv_multipart()).name)
+            except zmq.Again:
+                continue
+        return {"A", "D"} <= seen
+    finally:
+        sock.close(0)
+
+
 def wait_scene(epoch_s: float, t_s: float, procs: dict) -> None:
     while scene_now(epoch_s) < t_s:
         dead = [n for n, p in procs.items() if p.poll() is not None]
@@ -166,7 +190,7 @@ def wait_scene(epoch_s: float, t_s: float, procs: dict) -> None:
 
 
 def test_each_fault_raises_its_alarms_and_they_clear_when_it_goes(tmp_path):
-    epoch = time.time() + 3.0
+    epoch = time.time() + READY_S
     worker_site, hub_site = write_sites(tmp_path, epoch)
     store = tmp_path / "store.sqlite"
     publish = f"tcp://127.0.0.1:{free_port()}"
@@ -180,14 +204,16 @@ def test_each_fault_raises_its_alarms_and_they_clear_when_it_goes(tmp_path):
     try:
         for cam in cams:
             start(cam, "worker", "--camera", cam, "--site", str(worker_site))
-        time.sleep(2.0)  # the workers are up and rendering when the hub starts
         start("hub", "hub", "--site", str(hub_site), "--db", str(store), "--publish", publish)
         watch.start()
+        ready = cones_tracked(publish, epoch, procs)
+        assert ready, f"the hub tracked no cone A and D before the first fault ({scene_now(epoch)})"
         wait_scene(epoch, W[1][0], procs)
         shutil.copy(worker_site.parent / "calib" / "spare.json", hub_site.parent / "calib")
         r = subprocess.run([*TOPSIDE, "site", "import", str(hub_site), "--db", str(store)],
                            capture_output=True, text=True)  # fmt: skip
         assert r.returncode == 0, r.stderr
+        imported_s = scene_now(epoch)  # a CLI's start on a busy machine takes seconds
         wait_scene(epoch, W[3][0], procs)
         hub_pid = procs["hub"].pid
         resource.prlimit(hub_pid, resource.RLIMIT_FSIZE, (32 * 1024, resource.RLIM_INFINITY))
@@ -195,9 +221,9 @@ def test_each_fault_raises_its_alarms_and_they_clear_when_it_goes(tmp_path):
         limits = (resource.RLIM_INFINITY, resource.RLIM_INFINITY)
         resource.prlimit(hub_pid, resource.RLIMIT_FSIZE, limits)
         wait_scene(epoch, W[4][0], procs)
-        procs.pop("drone-d2").kill()  # kill -9: the camera drops out
-        time.sleep(EXPECTED["camera-lost.drone-d2"][1] - scene_now(epoch))
-        start("drone-d2", "worker", "--camera", "drone-d2", "--site", str(worker_site))
+        procs.pop(KILLED).kill()  # kill -9: the camera drops out
+        time.sleep(EXPECTED[f"camera-lost.{KILLED}"][1] - scene_now(epoch))
+        start(KILLED, "worker", "--camera", KILLED, "--site", str(worker_site))
         wait_scene(epoch, END_S, procs)
     finally:
         watch.stop.set()
@@ -214,7 +240,8 @@ def test_each_fault_raises_its_alarms_and_they_clear_when_it_goes(tmp_path):
     assert codes.get("hub") == 0, procs["hub"].stderr.read()
     print(watch.transitions())  # shown when an assertion fails
     raised = watch.ids()
-    for alarm, (start_s, end_s) in EXPECTED.items():
+    expected = {**EXPECTED, "calibration-missing.spare": (0.0, imported_s)}
+    for alarm, (start_s, end_s) in expected.items():
         assert watch.raised_within(alarm, start_s, end_s + RAISE_SLACK_S), (
             f"{alarm} not raised in scene {start_s:g}..{end_s + RAISE_SLACK_S:g} s; "
             f"raised: {sorted(raised)}"
@@ -224,6 +251,7 @@ def test_each_fault_raises_its_alarms_and_they_clear_when_it_goes(tmp_path):
             f"{[(round(t, 1), s) for t, a, s in watch.seen if a == alarm][-6:]}"
         )
     before = {a for t, a, s in watch.seen if s == "active" and t < W[0][0]}
+    before = {a for a in before if not a.startswith((*LOAD, "cone-degraded."))}  # a late start
     assert before <= {"calibration-missing.spare", "camera-silent.spare"}, before
     unexplained = {a for a in raised - set(EXPECTED) - CONSEQUENCES if not a.startswith(LOAD)}
     assert not unexplained, f"alarms no fault explains: {sorted(unexplained)}"

@@ -333,7 +333,7 @@ class SimSource:
         self.renderer = None
         self.duration_s = 0.0
         self.fps = DEFAULT_SIM_FPS
-        self.tick = -1
+        self.tick: int | None = None  # of the last frame read
         self.skipped = 0
         self.faulty = None  # worker.sim.faults.FaultyCamera with ?fault=
 
@@ -400,11 +400,11 @@ class SimSource:
             now = time.time() - epoch_wall_s
         else:
             now = time.monotonic() - self.epoch_s
-        tick = math.floor(now * self.fps)
-        if tick <= self.tick:  # wait for the next frame time
+        tick = math.floor(now * self.fps)  # before the epoch too: the scene runs, looped
+        if self.tick is not None and tick <= self.tick:  # wait for the next frame time
             tick = self.tick + 1
             time.sleep(max(0.0, tick / self.fps - now))
-        elif self.tick >= 0:
+        elif self.tick is not None:
             self.skipped += tick - self.tick - 1
         self.tick = tick
         t_s = epoch_wall_s + tick / self.fps if shared is not None else time.time()
