@@ -162,8 +162,16 @@ def main() -> None:
     emit(f"camera model {args.model}, {args.fps:g} fps, each scenario up to {args.max_s:g} s")
     t0 = time.time()
     jobs = [(n, args.model, args.fps, args.max_s) for n in names]
+    results = []
     with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
-        results = pool.map(_job, jobs, chunksize=1)
+        for r in pool.imap_unordered(_job, jobs, chunksize=1):
+            results.append(r)
+            print(
+                f"  {r['scenario']}: {sum(r['raised'].values())} raised "
+                f"({len(results)}/{len(jobs)}, {time.time() - t0:.0f} s)",
+                file=sys.stderr,
+            )
+    results.sort(key=lambda r: names.index(r["scenario"]))
     emit(f"\n{'scenario':<24}{'minutes':>8}  alarms raised (id: times)")
     total = Counter()
     for r in results:
