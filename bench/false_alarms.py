@@ -10,10 +10,10 @@ scene's clock: the cameras capture together at --fps, each frame arrives 20 ms a
 heartbeats go every 0.5 s. That is the live pipeline without the sockets and without waiting
 for the wall clock, so a 45 s scene takes what its frames cost to render and measure.
 
-Run from the checkout: `.venv/bin/python bench/false_alarms.py` (--jobs 2: about 10 minutes on
-two idle cores at the default 15 fps and the half camera model, the HD lenses at 960x540; each
-scenario for its whole procedure, capped at --max-s). Prints one row per scenario (scenario,
-minutes run, alarms raised by id) and writes the table to
+Run from the checkout: `.venv/bin/python bench/false_alarms.py` (--jobs 2: about 5 minutes on
+two idle cores at the default 12 fps and the small camera model, the HD lenses at 640x360, as
+the live fault test; each scenario for its whole procedure, capped at --max-s 30). Prints one
+row per scenario (scenario, minutes run, alarms raised by id) and writes the table to
 bench/results/false_alarms-<git short hash>.txt (--out elsewhere).
 """
 
@@ -144,9 +144,9 @@ def _job(args: tuple) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenarios", help="comma-separated (default: every one)")
-    parser.add_argument("--model", default="half", choices=sorted(CAMERA_MODELS))
-    parser.add_argument("--fps", type=float, default=15.0)
-    parser.add_argument("--max-s", type=float, default=50.0, help="scene seconds per scenario")
+    parser.add_argument("--model", default="small", choices=sorted(CAMERA_MODELS))
+    parser.add_argument("--fps", type=float, default=12.0)
+    parser.add_argument("--max-s", type=float, default=30.0, help="scene seconds per scenario")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, help="results file (default bench/results/...)")
     args = parser.parse_args()
