@@ -338,3 +338,31 @@ def test_a_marker_turned_on_its_plate_still_measures_its_pair():
         truth = motion.truth_array(np.array([t_s]))[0]
         assert abs(pair.roll_deg - 25.0) < 1.0
         assert np.abs(pair.offset_m - truth).max() < 0.05, (t_s, pair.offset_m, truth)
+
+
+def test_image_statistics_do_not_depend_on_the_frame_size():
+    """The same cameras at 640x360, 960x540 and 1920x1080: clean frames read alike and clear of
+    every threshold, defocused ones (14 px at HD) blurred beyond SHARP_FAR at every size."""
+    import cv2
+
+    from console.rules import CONTRAST_POOR, DARK_POOR, SHARP_FAR, SHARP_POOR
+    from worker.health import image_stats
+    from worker.sim.bundle import scenario_renderer
+    from worker.sim.faults import FaultyCamera
+    from worker.sim.scenarios import CAMERA_MODELS, SCENARIOS
+
+    spec = SCENARIOS["c2-p5"]
+    motion = spec.motion()
+    for cam in spec.layout.cameras[:2]:
+        clean, blurred = [], []
+        for model in ("small", "half", "hd"):
+            r = scenario_renderer(spec, cam, motion, CAMERA_MODELS[model])
+            clean.append(image_stats(cv2.cvtColor(r.render(3.0), cv2.COLOR_BGR2GRAY)))
+            soft = FaultyCamera(parse_faults({"fault": "defocus:14"}), r).render(3.0, 3.0)
+            blurred.append(image_stats(cv2.cvtColor(soft, cv2.COLOR_BGR2GRAY)))
+        for key, spread in (("brightness", 8.0), ("contrast", 8.0), ("sharpness", 0.3)):
+            values = [s[key] for s in clean]
+            assert max(values) - min(values) < spread, (cam.id, key, values)
+        assert all(s["brightness"] > DARK_POOR and s["contrast"] > CONTRAST_POOR for s in clean)
+        assert all(s["saturated"] == 0.0 and s["sharpness"] > SHARP_POOR for s in clean)
+        assert all(s["sharpness"] < SHARP_FAR for s in blurred), (cam.id, blurred)
