@@ -15,6 +15,7 @@ MIN_RATE_HZ = 10.0  # thesis Table 2.1: at least 10 Hz
 LOWER_WATCH_M = 1.0  # clearance under which a cone outside its tolerance means DO NOT LOWER
 LOWERING_MPS = 0.05  # ... while it comes down faster than this (crane or heave), or
 LOWER_ALWAYS_M = 0.25  # ... whatever it does below this clearance
+LOWER_OFF_S = 10.0  # longer than a wave period: heave brings it down every few seconds
 REPROJ_WARN_PX = 2.0  # a marker this far from its model: damaged, bent or dirty
 CONE_LOST_S = 1.0  # a monitored cone with no position for this long
 SKEW_WARN_S = 0.2  # a camera host's clock this far from the hub's spoils the fusion by time
@@ -203,7 +204,7 @@ def cone_conditions(
                 f"do-not-lower.{cone}", HIGH,
                 f"DO NOT LOWER: cone {cone} {side}, {fore}",
                 f"stop lowering; bring cone {cone} within {tolerance_m * 100:.0f} cm first",
-                cone, off_delay_s=1.0,
+                cone, off_delay_s=LOWER_OFF_S,
             )
         )  # fmt: skip
     return out
