@@ -523,9 +523,9 @@ class Hub:
         if len(heights) < 3 or heights[-1][0] - heights[0][0] < DESCENT_S / 2:
             return None
         t, z = np.array(heights).T
-        (slope, _), cov = np.polyfit(t - t[-1], z, 1, cov="unscaled")
-        dof = max(len(t) - 2, 1)
-        scatter = float(np.sum((z - np.polyval((slope, _), t - t[-1])) ** 2)) / dof
+        t = t - t[-1]
+        (slope, intercept), cov = np.polyfit(t, z, 1, cov="unscaled")
+        scatter = float(np.sum((z - slope * t - intercept) ** 2)) / max(len(t) - 2, 1)
         sigma = math.sqrt(max(float(cov[0, 0]) * scatter, 0.0))
         return -float(slope) - DESCENT_SIGMAS * sigma  # surely coming down at least this fast
 
