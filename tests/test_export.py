@@ -92,8 +92,12 @@ def test_the_csv_export_holds_every_row_exactly_and_its_manifest_verifies(sim_se
     assert manifest["session"]["started_s"] == session["started_s"]
     assert manifest["software"]["recorded_by"] == session["software"]
     assert set(manifest["software"]["workers"]) == set(manifest["calibrations"])
-    first = min(db.execute(f"select min(t_s) from {t}").fetchone()[0] for t in TABLES)
-    last = max(db.execute(f"select max(t_s) from {t}").fetchone()[0] for t in TABLES)
+
+    def span(agg: str) -> list[float]:  # a table without rows (no alarm in a clean run) has none
+        values = [db.execute(f"select {agg}(t_s) from {t}").fetchone()[0] for t in TABLES]
+        return [v for v in values if v is not None]
+
+    first, last = min(span("min")), max(span("max"))
     assert manifest["time_span"]["first_t_s"] == first
     assert manifest["time_span"]["last_t_s"] == last
 
