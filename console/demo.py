@@ -31,9 +31,20 @@ DRONE_FLIGHT_MIN = 35.0  # DJI M210 RTK (thesis 4.5)
 
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A free TCP port on 127.0.0.1, even and with the next one free too: a hub's control
+    socket takes its publish port + 1, so no port handed out here can be another's control
+    port (two calls in a row can give neighbouring ports)."""
+    while True:
+        with socket.socket() as s, socket.socket() as beside:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+            if port % 2 or port >= 65535:
+                continue
+            try:
+                beside.bind(("127.0.0.1", port + 1))
+            except OSError:
+                continue
+            return port
 
 
 def write_live_site(scenario: str, model_name: str, fps: float, folder: Path) -> Path:

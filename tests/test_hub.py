@@ -3,7 +3,6 @@ tracked and recorded, garbage counted and survived, the last values for a late c
 session resumed after a restart. (Workers feeding a hub end to end: tests/test_live.py.)"""
 
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,6 +15,7 @@ import sqlite_utils
 import zmq
 
 from console.cones import epochs
+from console.demo import free_port
 from console.hub import STALE_S, Hub, closed_epochs
 from db.site import parse_site
 from worker import protocol
@@ -78,12 +78,6 @@ yaw_deg = 45.0
 axes = ["x", "y", "z"]
 endpoint = "tcp://127.0.0.1:{p2}"
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

@@ -6,7 +6,6 @@ worker resumes the same session. Also the demo, headless."""
 import csv
 import dataclasses
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,6 +16,7 @@ import pytest
 import sqlite_utils
 import zmq
 
+from console.demo import free_port
 from db.site import parse_site, site_to_toml
 from tests.cli import topside
 from worker import protocol
@@ -30,12 +30,6 @@ SECONDS = 1.0
 def bundle(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("live") / "c2-p5"
     return render_bundle("c2-p5", out, camera="thesis", duration_s=SECONDS)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def live_site(bundle: Path, folder: Path) -> Path:

@@ -2,7 +2,6 @@
 without CURVE, is refused at the handshake; key files are private; `topside keys` makes them."""
 
 import re
-import socket
 import stat
 import subprocess
 import time
@@ -11,14 +10,9 @@ from pathlib import Path
 import pytest
 import zmq
 
+from console.demo import free_port
 from tests.cli import topside
 from worker.security import HubAuth, KeysError, make_keys, secure_worker
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def publisher(ctx, keys, camera):

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import zmq
 
+from console.demo import free_port
 from console.replay import _replay_pairs
 from db.site import parse_site, site_to_toml
 from worker.health import Health, one_line, source_state
@@ -41,12 +42,6 @@ def bundle(tmp_path_factory) -> Path:
     return render_bundle(
         "c2-p5", tmp_path_factory.mktemp("w") / "b", camera="thesis", duration_s=0.5
     )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def worker_site(bundle: Path, folder: Path, source: str | None = None) -> tuple[Path, str]:
