@@ -31,20 +31,19 @@ DRONE_FLIGHT_MIN = 35.0  # DJI M210 RTK (thesis 4.5)
 
 
 def free_port() -> int:
-    """A free TCP port on 127.0.0.1, even and with the next one free too: a hub's control
-    socket takes its publish port + 1, so no port handed out here can be another's control
-    port (two calls in a row can give neighbouring ports)."""
-    while True:
+    """A free TCP port on 127.0.0.1 with the next one free too, for a hub's publish socket
+    (its control socket takes the port + 1). Linux hands out odd ports to bind() and even ones
+    to connect(), so the ports from here are odd and none is another's control port."""
+    for _ in range(100):
         with socket.socket() as s, socket.socket() as beside:
             s.bind(("127.0.0.1", 0))
             port = int(s.getsockname()[1])
-            if port % 2 or port >= 65535:
-                continue
             try:
                 beside.bind(("127.0.0.1", port + 1))
             except OSError:
                 continue
             return port
+    return port
 
 
 def write_live_site(scenario: str, model_name: str, fps: float, folder: Path) -> Path:

@@ -594,11 +594,13 @@ class Hub:
             recent = self.rejections[cone]
             while recent and now - recent[0][0] > rules.JUMP_WINDOW_S:
                 recent.popleft()
-            counts: dict[str, int] = {}
-            for _, cams in recent:
+            counts: dict[str, tuple[int, float, float]] = {}  # camera -> (n, first, last)
+            for t, cams in recent:
                 for cam in cams:
-                    counts[cam] = counts.get(cam, 0) + 1
-            out += rules.jump_conditions(cone, counts)
+                    n, first, _ = counts.get(cam, (0, t, t))
+                    counts[cam] = (n + 1, first, t)
+            spans = {cam: (n, last - first) for cam, (n, first, last) in counts.items()}
+            out += rules.jump_conditions(cone, spans)
         out += rules.system_conditions(self.store_error, self.recorder.dropped)
         out += rules.security_conditions(self.refused, now)
         out += rules.handover_conditions(self.recent_handovers, now)

@@ -35,6 +35,7 @@ MIN_DECODE_PX = 24.0  # 8 modules of ARUCO_MIP_36h12 at 3 px each (as console/ch
 ROTATED_DEG = 5.0  # a topside target turned this far in its plane against the jacket's
 JUMP_EPOCHS = 3  # a camera left out of its cone this many times within JUMP_WINDOW_S
 JUMP_WINDOW_S = 2.0
+JUMP_SPAN_S = 1.0  # ... from the first to the last of them, at least
 
 
 def camera_conditions(
@@ -433,10 +434,14 @@ def rotation_conditions(camera: str, pair: str, roll_deg: float) -> list[Conditi
     ]  # fmt: skip
 
 
-def jump_conditions(cone: str, rejected: dict[str, int]) -> list[Condition]:
+def jump_conditions(cone: str, rejected: dict[str, tuple[int, float]]) -> list[Condition]:
     """A camera whose value of the cone jumped beyond what the topside can move (left out by
-    the tracker, console/cones.py) JUMP_EPOCHS times or more within JUMP_WINDOW_S."""
-    cams = sorted(c for c, n in rejected.items() if n >= JUMP_EPOCHS)
+    the tracker, console/cones.py) JUMP_EPOCHS times or more within JUMP_WINDOW_S, over at least
+    JUMP_SPAN_S (camera -> (times, first to last s)): a marker knocked or moved goes on being
+    left out; a pose that flips for a few frames (the tracker's business) is no alarm."""
+    cams = sorted(
+        c for c, (n, span_s) in rejected.items() if n >= JUMP_EPOCHS and span_s >= JUMP_SPAN_S
+    )
     if not cams:
         return []
     return [

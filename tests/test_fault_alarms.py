@@ -294,8 +294,9 @@ def test_pair_calibration_size_rotation_and_jump_rules():
     assert marker_size_conditions("c", "p", 50.0, 0.05, 0.15) == []
     assert rotation_conditions("c", "p", 3.0) == []
     assert rotation_conditions("c", "p", -25.0)[0].priority == 4  # information only
-    assert jump_conditions("A", {"cam1": 2}) == []
-    assert "cam1 jumped" in jump_conditions("A", {"cam1": 3, "cam2": 1})[0].text
+    assert jump_conditions("A", {"cam1": (2, 1.5)}) == []
+    assert jump_conditions("A", {"cam1": (6, 0.3)}) == []  # a pose flipped for a few frames
+    assert "cam1 jumped" in jump_conditions("A", {"cam1": (3, 1.2), "cam2": (1, 0.0)})[0].text
 
 
 def test_fault_options_are_checked():
