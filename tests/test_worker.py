@@ -455,6 +455,31 @@ def test_configuration_errors_are_one_line_and_exit_2(bundle, tmp_path):
     assert "cannot bind" in r.stderr and "--endpoint" in r.stderr
 
 
+def test_a_port_held_for_a_moment_is_waited_for(bundle, tmp_path):
+    """A restarted worker's port can still be held a moment (the old process going, another
+    program's passing connection): it waits for it instead of giving up."""
+    site, endpoint = worker_site(bundle, tmp_path)
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", int(endpoint.rsplit(":", 1)[1])))
+    busy.listen()
+    proc = start_worker(site, "--loop")
+    sub = None
+    try:
+        time.sleep(2.0)
+        assert proc.poll() is None, proc.stderr.read()
+        busy.close()
+        sub = Subscriber(endpoint)
+        sub.until(lambda: len(sub.health()) >= 2, 15, proc)
+        assert stop_worker(proc)[0] == 0
+        assert "is taken, waiting" in proc.stderr.read()
+    finally:
+        busy.close()
+        if proc.poll() is None:
+            proc.kill()
+        if sub is not None:
+            sub.close()
+
+
 # ---------------------------------------------------------------- the pure parts
 
 

@@ -47,6 +47,7 @@ from worker.sources import (
 )
 
 BACKOFF_START_S = 0.5
+BIND_WAIT_S = 5.0  # a port in use is tried again this long before the worker gives up
 BACKOFF_MAX_S = 10.0
 HEARTBEAT_S = 0.5  # twice the 1 Hz the protocol asks for, so a late one still makes 1 Hz
 POLL_S = 0.1  # the main loop looks at the stop flag at least this often
@@ -308,7 +309,7 @@ class Worker:
             if c.connect:
                 sock.connect(c.endpoint)
             else:
-                sock.bind(c.endpoint)
+                self._bind(sock, c.endpoint)
         except zmq.ZMQError as exc:
             sock.close(0)
             how = "connect to" if c.connect else "bind"
@@ -319,6 +320,20 @@ class Worker:
             )
             raise WorkerError(f"cannot {how} {c.endpoint} ({exc.strerror}): {hint}") from None
         return sock
+
+    def _bind(self, sock: zmq.Socket, endpoint: str) -> None:
+        """Binds, waiting out a port held for a moment (the old process of a restart not yet
+        gone, another program's passing connection); still taken after BIND_WAIT_S: raises."""
+        deadline = time.monotonic() + BIND_WAIT_S
+        while True:
+            try:
+                sock.bind(endpoint)
+                return
+            except zmq.ZMQError as exc:
+                if exc.errno != zmq.EADDRINUSE or time.monotonic() > deadline:
+                    raise
+                self.log(f"worker {self.config.camera.id}: {endpoint} is taken, waiting")
+                time.sleep(0.5)
 
     def run(self) -> int:
         c = self.config
