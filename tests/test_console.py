@@ -513,3 +513,9 @@ def test_eight_cameras_at_30_hz_coalesce_to_the_newest_value():
         asyncio.run(go())
     finally:
         pub.close(0)
+
+
+def test_the_crews_words_name_a_side_only_when_there_is_one():
+    assert words(0.32, -0.05) == ("0.32 m to port", "0.05 m ahead")
+    assert words(-0.004, 0.004) == ("centred port/stbd", "centred fore/aft")
+    assert words(-0.006, 0.0) == ("0.01 m to starboard", "centred fore/aft")
