@@ -51,24 +51,19 @@ def eight_camera_site(scenario: str, model: str, fps: float, folder: Path) -> Pa
     own endpoint)."""
     path = write_live_site(scenario, model, fps, folder)
     site = parse_site(path)
+    for c in site.cameras:  # the twin's calibration is its own file, of the same camera model
+        src = folder / "calib" / f"{c.id}.json"
+        (folder / "calib" / f"{c.id}-2.json").write_bytes(src.read_bytes())
     twins = tuple(
         dataclasses.replace(
             c,
             id=f"{c.id}-2",
             source=f"{c.source}&camera={c.id}",
+            calibration=f"calib/{c.id}-2.json",
             endpoint=f"tcp://127.0.0.1:{free_port()}",
             flight_min=None,
         )
         for c in site.cameras
-    )
-    for c in site.cameras:  # the twin's calibration is its own file, of the same camera model
-        src = folder / "calib" / f"{c.id}.json"
-        (folder / "calib" / f"{c.id}-2.json").write_bytes(src.read_bytes())
-    twins = tuple(
-        dataclasses.replace(t, calibration=t.calibration.replace(t.id[:-2], t.id))
-        if t.calibration
-        else t
-        for t in twins
     )
     path.write_text(site_to_toml(dataclasses.replace(site, cameras=site.cameras + twins)))
     return path

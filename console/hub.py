@@ -128,6 +128,7 @@ class Hub:
         self.tracker = ConeTracker(site)
         self.latency_s = latency_s
         self.window_s = window_s
+        self.endpoint_camera = {camera_endpoint(site, c): c.id for c in site.cameras}
         self.connect = connect if connect is not None else [
             camera_endpoint(site, c) for c in site.cameras
         ]  # fmt: skip
@@ -628,8 +629,8 @@ class Hub:
         keys = []
         while self.auth is not None and self.auth.refused:
             keys.append(self.auth.refused.popleft()[1])  # the keys ZAP turned away
-        cameras = {camera_endpoint(self.site, c): c.id for c in self.site.cameras}
-        who = f"camera {cameras[endpoint]}" if endpoint in cameras else endpoint
+        camera = self.endpoint_camera.get(endpoint)
+        who = f"camera {camera}" if camera else endpoint
         if msg["event"] == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
             why = "its key is not listed" + (f" ({keys[-1]})" if keys else "")
         elif msg["event"] == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL or (

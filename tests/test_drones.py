@@ -1,17 +1,13 @@
 """Drone cameras: the endurance timer's alarms and the hand-over gap (console/drones.py), and
 the hub taking a drone on and off station over its control socket."""
 
-import threading
-import time
-
 import pytest
 
 from console.alarms import INFO
 from console.drones import DroneTimer, HandoverWatch, drone_conditions
 from console.hub import Hub
-from console.view import request
 from db.site import parse_site
-from tests.test_hub import SITE, free_port, meas
+from tests.test_hub import SITE, ask, free_port, meas
 from worker import protocol
 
 
@@ -59,18 +55,6 @@ def drone_hub(tmp_path):
     hub = Hub(site, tmp_path / "store.sqlite", publish=f"tcp://127.0.0.1:{ports['hub']}")
     yield hub
     hub.close()
-
-
-def ask(hub, body):
-    out = {}
-    th = threading.Thread(target=lambda: out.update(r=request(hub.control_endpoint, body)))
-    th.start()
-    deadline = time.monotonic() + 3
-    while th.is_alive() and time.monotonic() < deadline:
-        if hub.control.poll(50):
-            hub._control()
-    th.join(1)
-    return out["r"]
 
 
 def test_the_hub_times_a_drone_on_station_and_refuses_a_fixed_camera(drone_hub):

@@ -5,6 +5,7 @@ session resumed after a restart. (Workers feeding a hub end to end: tests/test_l
 import signal
 import subprocess
 import sys
+import threading
 import time
 from types import SimpleNamespace
 
@@ -17,6 +18,7 @@ import zmq
 from console.cones import epochs
 from console.demo import free_port
 from console.hub import STALE_S, Hub, closed_epochs
+from console.view import request
 from db.site import parse_site
 from worker import protocol
 
@@ -491,11 +493,23 @@ def test_a_worker_speaking_for_another_camera_or_from_the_future_is_refused(hub_
     assert hub_here.stats.decode_errors == 2 and hub_here.buffer == []
 
 
+def ask(hub, body):
+    """The console's request (console.view.request), answered by the hub's loop step."""
+    out = {}
+    th = threading.Thread(target=lambda: out.update(r=request(hub.control_endpoint, body)))
+    th.start()
+    deadline = time.monotonic() + 3
+    while th.is_alive() and time.monotonic() < deadline:
+        if hub.control.poll(50):
+            hub._control()
+    th.join(1)
+    return out["r"]
+
+
 def test_alarms_raised_acknowledged_over_the_control_socket_and_garbage_refused(hub_here):
     """A camera whose heartbeats stop raises camera-lost; a console acknowledges it over the
     control socket; the transitions land in alarm_log with the operator; garbage gets a reply
     that says so, and the hub carries on."""
-    from console.view import request
 
     hub = hub_here
     t0 = time.time()
@@ -506,27 +520,13 @@ def test_alarms_raised_acknowledged_over_the_control_socket_and_garbage_refused(
     hub.tick(t0 + 3.3)
     assert hub.alarms.alarms["camera-lost.cam1"].priority == 1
 
-    def ask(body):
-        """The console's request, answered by the hub's loop step."""
-        import threading
-
-        out = {}
-        th = threading.Thread(target=lambda: out.update(r=request(hub.control_endpoint, body)))
-        th.start()
-        deadline = time.monotonic() + 3
-        while th.is_alive() and time.monotonic() < deadline:
-            if hub.control.poll(50):
-                hub._control()
-        th.join(1)
-        return out["r"]
-
-    reply = ask({"op": "ack", "alarm": "camera-lost.cam1", "operator": "anna@bridge"})
+    reply = ask(hub, {"op": "ack", "alarm": "camera-lost.cam1", "operator": "anna@bridge"})
     assert reply == {"v": 1, "ok": True, "text": "acknowledged 1 alarm"}
     assert (
-        ask({"op": "explode"})["text"]
+        ask(hub, {"op": "explode"})["text"]
         == "unknown op 'explode' (ack, shelve, on_station, off_station)"
     )
-    assert ask({"op": "shelve", "alarm": "camera-lost.cam1"}) == {
+    assert ask(hub, {"op": "shelve", "alarm": "camera-lost.cam1"}) == {
         "v": 1, "ok": False, "text": "shelve needs seconds",
     }  # fmt: skip
     raw = zmq.Context.instance().socket(zmq.REQ)

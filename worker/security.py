@@ -104,19 +104,16 @@ class HubAuth:
             public, _ = _load(path, False)
             self.names[public] = path.stem
         self.refused: deque[tuple[float, str]] = deque(maxlen=1000)  # (time, z85 key)
-        self.admitted: dict[str, float] = {}  # worker -> when it last got in
         self.auth = ThreadAuthenticator(ctx)
         self.auth.start()
         self.auth.configure_curve_callback(domain="*", credentials_provider=self)
 
     def callback(self, domain: str, key: bytes) -> bool:
         """ZAP's question, from the authenticator's thread: may this public key in?"""
-        name = self.names.get(key)
-        if name is None:
-            self.refused.append((time.time(), key.decode("ascii", "replace")))
-            return False
-        self.admitted[name] = time.time()
-        return True
+        if key in self.names:
+            return True
+        self.refused.append((time.time(), key.decode("ascii", "replace")))
+        return False
 
     def secure(self, sock: zmq.Socket) -> None:
         """Before the socket binds or connects."""
