@@ -110,11 +110,13 @@ def test_the_csv_export_holds_every_row_exactly_and_its_manifest_verifies(sim_se
             assert f["rows"] == manifest["tables"][f["table"]]["rows"]
     rows = sum(int(f.get("rows", 0)) for f in manifest["files"])  # as the console counts them
     assert rows == sum(sqlite_utils.Database(sim_session)[t].count for t in TABLES)
-    snaps = db.execute("select jpeg from snapshots order by rowid").fetchall()
-    assert len(snaps) > 0 and manifest["tables"]["snapshots"]["blob_files"] == len(snaps)
+    stored = {(cam, frame): jpeg for cam, frame, jpeg in db.execute(
+        "select camera, frame, jpeg from snapshots")}  # fmt: skip
+    assert len(stored) > 0 and manifest["tables"]["snapshots"]["blob_files"] == len(stored)
     with (csv_export / "snapshots.csv").open(newline="") as fh:
-        files = [r["jpeg"] for r in csv.DictReader(fh)]
-    assert [(csv_export / f).read_bytes() for f in files] == [j for (j,) in snaps]
+        exported = {(r["camera"], int(r["frame"])): (csv_export / r["jpeg"]).read_bytes()
+                    for r in csv.DictReader(fh)}  # fmt: skip
+    assert exported == stored  # every image, each in the file its row names
     assert mode(csv_export) == 0o700
     assert {mode(p) for p in csv_export.rglob("*") if p.is_file()} == {0o600}
     assert {mode(p) for p in csv_export.rglob("*") if p.is_dir()} == {0o700}
