@@ -17,7 +17,12 @@ from worker.detect import Detection
 
 SAMPLES_PER_EDGE = 24
 END_MARGIN = 0.12  # fraction of each edge left out at both ends, away from the corner blur
-STEP_PX = 0.25
+# Each profile across an edge: this many samples over twice the marker's reach (at most
+# MAX_REACH_PX), so MAX_STEP_PX apart at the most and finer on small markers. One count for all
+# markers lets a frame's markers be sampled and fitted together, in one set of array operations.
+MAX_REACH_PX = 6.0
+MAX_STEP_PX = 0.25
+SAMPLES_ACROSS = round(2 * MAX_REACH_PX / MAX_STEP_PX) + 1
 # Edge points off the fitted line by more than 3 robust sigmas are dropped; in normalised image
 # coordinates, so this floor (about 0.05 px at f = 1000 px) keeps clean edges whole.
 OUTLIER_FLOOR = 5e-5
@@ -44,36 +49,46 @@ def _median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def _edge_points(
-    gray: np.ndarray, a: np.ndarray, b: np.ndarray, reach_px: float
+    gray: np.ndarray, a: np.ndarray, b: np.ndarray, reach_px: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-pixel points of the step edges from corners a to b (image px, (4, 2) each), all four
-    edges in one go: points (4, SAMPLES_PER_EDGE, 2) and which of them are kept (4, n)."""
+    """Sub-pixel points of the step edges from corners a to b of m markers (image px, (m, 4, 2)
+    each), all their edges in one go, each marker's profiles reaching reach_px (m,) either side:
+    points (4m, SAMPLES_PER_EDGE, 2) and which of them are kept (4m, n)."""
+    a, b = a.reshape(-1, 2), b.reshape(-1, 2)
     along = b - a
     u = along / np.linalg.norm(along, axis=1, keepdims=True)
-    normal = np.stack([-u[:, 1], u[:, 0]], axis=1)  # (4, 2)
+    normal = np.stack([-u[:, 1], u[:, 0]], axis=1)  # (4m, 2)
     s = np.linspace(END_MARGIN, 1 - END_MARGIN, SAMPLES_PER_EDGE)
-    offsets = np.arange(-reach_px, reach_px + 1e-9, STEP_PX)
-    base = a[:, None, :] + s[None, :, None] * along[:, None, :]  # (4, n, 2)
-    grid = base[:, :, None, :] + offsets[None, None, :, None] * normal[:, None, None, :]
-    grid = grid.reshape(4 * SAMPLES_PER_EDGE, len(offsets), 2).astype(np.float32)
-    profile = cv2.remap(
-        gray, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-    )
+    steps = SAMPLES_ACROSS
+    reach = np.repeat(reach_px, 4)  # per edge
+    offsets = reach[:, None] * np.linspace(-1.0, 1.0, steps)[None, :]  # (4m, steps)
+    base = a[:, None, :] + s[None, :, None] * along[:, None, :]  # (4m, n, 2)
+    # The sample grid, x and y apart (remap takes two contiguous maps): (4m * n, steps) each.
+    xy = [
+        (base[:, :, k, None] + offsets[:, None, :] * normal[:, k, None, None])
+        .reshape(-1, steps)
+        .astype(np.float32)
+        for k in (0, 1)
+    ]
+    profile = cv2.remap(gray, xy[0], xy[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     profile = profile.astype(np.float64)
     # The step's position from its area: with the two plateau levels at the ends of the profile,
     # the normalised profile integrates to the distance from one end to the edge. Unlike the
     # steepest point, this is free of pixel locking and of any symmetric blur.
-    ends = max(2, len(offsets) // 6)
+    ends = max(2, steps // 6)
     lo_side = profile[:, :ends].mean(axis=1)
     hi_side = profile[:, -ends:].mean(axis=1)
     contrast = hi_side - lo_side
     q = (profile - lo_side[:, None]) / np.where(np.abs(contrast) < 1e-9, 1.0, contrast)[:, None]
-    area = np.trapezoid(np.clip(q, -0.2, 1.2), dx=STEP_PX, axis=1)
-    pos = (offsets[-1] - area).reshape(4, SAMPLES_PER_EDGE)
-    strength = np.abs(contrast).reshape(4, SAMPLES_PER_EDGE)
-    every = np.ones_like(strength, dtype=bool)
+    step_px = np.repeat(2 * reach / (steps - 1), SAMPLES_PER_EDGE)  # per profile
+    area = np.trapezoid(np.clip(q, -0.2, 1.2), axis=1) * step_px
+    pos = (np.repeat(reach, SAMPLES_PER_EDGE) - area).reshape(-1, SAMPLES_PER_EDGE)
+    strength = np.abs(contrast).reshape(-1, SAMPLES_PER_EDGE)
     # Keep only clean steps: enough contrast, and the edge well inside the profile.
-    keep = (strength > 0.5 * _median(strength, every)[:, None]) & (np.abs(pos) < 0.8 * reach_px)
+    every = np.ones_like(strength, dtype=bool)
+    keep = (strength > 0.5 * _median(strength, every)[:, None]) & (
+        np.abs(pos) < 0.8 * reach[:, None]
+    )
     return base + pos[..., None] * normal[:, None, :], keep
 
 
@@ -91,39 +106,85 @@ def _line_normals(points: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.
     return n, (n * centre).sum(axis=1)
 
 
-def _fit_lines(points: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """Total least squares lines n.x = c through each row of (rows, n, 2) points where keep
+def _enough(keep: np.ndarray) -> np.ndarray:
+    """Per marker (keep: (4m, n)): whether each of its four edges kept enough points, (m,)."""
+    return (keep.sum(axis=1) >= SAMPLES_PER_EDGE // 2).reshape(-1, 4).all(axis=1)
+
+
+def _fit_lines(points: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Total least squares lines n.x = c through each row of (4m, n, 2) points where keep
     holds, refitted without the points that lie off them (something dark in the quiet zone
-    along part of an edge); None when any line has too few points left."""
-    valid = keep
+    along part of an edge); and per marker whether every one of its lines kept enough points
+    (m,), its lines being meaningless where not."""
+    valid, ok = keep, _enough(keep)
     for _ in range(2):
         n, c = _line_normals(points, keep)
         dev = (points * n[:, None, :]).sum(axis=2) - c[:, None]
         spread = np.abs(dev - _median(dev, keep)[:, None])
         mad = _median(spread, keep)
         keep = valid & (np.abs(dev) <= np.maximum(3.0 * 1.4826 * mad, OUTLIER_FLOOR)[:, None])
-        if np.any(keep.sum(axis=1) < SAMPLES_PER_EDGE // 2):
-            return None
-    return _line_normals(points, keep)
+        ok &= _enough(keep)
+    n, c = _line_normals(points, keep)
+    return n, c, ok
 
 
 def _corners_from_edges(
-    gray: np.ndarray, c: np.ndarray, K: np.ndarray, dist: np.ndarray, reach_px: float
-) -> np.ndarray | None:
-    points_px, keep = _edge_points(gray, c, np.roll(c, -1, axis=0), reach_px)
-    if np.any(keep.sum(axis=1) < SAMPLES_PER_EDGE // 2):
-        return None
+    gray: np.ndarray, c: np.ndarray, K: np.ndarray, dist: np.ndarray, reach_px: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The corners (m, 4, 2) of m markers from their edges, and which markers gave them (m,)."""
+    m = len(c)
+    points_px, keep = _edge_points(gray, c, np.roll(c, -1, axis=1), reach_px)
+    ok = _enough(keep)
     points = np.zeros_like(points_px)
     points[keep] = _normalised(points_px[keep], K, dist)
-    lines = _fit_lines(points, keep)
-    if lines is None:
-        return None
-    n, cs = lines
-    A = np.stack([np.roll(n, 1, axis=0), n], axis=1)  # corner i: edges i - 1 and i
-    if np.any(np.abs(np.linalg.det(A)) < 1e-12):
-        return None
-    rhs = np.stack([np.roll(cs, 1), cs], axis=1)
-    return _distort(np.linalg.solve(A, rhs[..., None])[..., 0], K, dist)
+    n, cs, fitted = _fit_lines(points, keep)
+    ok &= fitted
+    n, cs = n.reshape(m, 4, 2), cs.reshape(m, 4)
+    A = np.stack([np.roll(n, 1, axis=1), n], axis=2)  # corner i: edges i - 1 and i, (m, 4, 2, 2)
+    ok &= np.all(np.abs(np.linalg.det(A)) >= 1e-12, axis=1)
+    A[~ok] = np.eye(2)  # solvable; those markers' corners are dropped
+    rhs = np.stack([np.roll(cs, 1, axis=1), cs], axis=2)
+    corners = np.linalg.solve(A, rhs[..., None])[..., 0]
+    return _distort(corners.reshape(-1, 2), K, dist).reshape(m, 4, 2), ok
+
+
+def _reach_px(c: np.ndarray, module_count: int) -> np.ndarray:
+    """How far each marker's profiles reach either side of its edges, px (m,): inside the black
+    border and the white quiet zone, a module wide each."""
+    side_px = np.linalg.norm(c - np.roll(c, -1, axis=1), axis=2).mean(axis=1)
+    return np.clip(0.8 * side_px / module_count, 1.0, MAX_REACH_PX)
+
+
+def refine_many(
+    gray: np.ndarray,
+    corners_px: np.ndarray,
+    K: np.ndarray,
+    dist: np.ndarray,
+    module_count: int = 8,
+    passes: int = 2,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The corners (m, 4, 2) of m markers refined from their four outer edges, and which were
+    (m,); a marker whose edges fail keeps its input corners. All in one set of array operations
+    a pass (about the cost of one marker).
+
+    module_count: modules across the marker, its bits and the black border (8 for 6x6).
+
+    A second pass re-centres the profiles on the edges found by the first: a profile that sits
+    off-centre on a blurred edge sees one plateau less well than the other.
+    """
+    c = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
+    reach = _reach_px(c, module_count)
+    current, ok = c.copy(), np.ones(len(c), dtype=bool)
+    for _ in range(passes):
+        idx = np.flatnonzero(ok)
+        if len(idx) == 0:
+            break
+        found, good = _corners_from_edges(gray, current[idx], K, dist, reach[idx])
+        good &= np.linalg.norm(found - c[idx], axis=2).max(axis=1) <= 2.0
+        ok[idx] = good
+        current[idx[good]] = found[good]
+    current[~ok] = c[~ok]
+    return current, ok
 
 
 def refine_corners(
@@ -134,32 +195,34 @@ def refine_corners(
     module_count: int = 8,
     passes: int = 2,
 ) -> np.ndarray:
-    """Corners (4, 2) refined from the four outer edges; the input corners if any edge fails.
+    """One marker's corners (4, 2) refined from its four outer edges (refine_many); the input
+    corners if any edge fails."""
+    out, _ = refine_many(gray, corners_px, K, dist, module_count, passes)
+    return out[0]
 
-    module_count: modules across the marker, its bits and the black border (8 for 6x6).
 
-    A second pass re-centres the profiles on the edges found by the first: a profile that sits
-    off-centre on a blurred edge sees one plateau less well than the other.
-    """
-    c = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
-    side_px = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
-    module_px = side_px / module_count
-    # The black border and the white quiet zone are a module wide each: stay inside both.
-    reach_px = float(np.clip(0.8 * module_px, 1.0, 6.0))
-    refined = c
-    for _ in range(passes):
-        found = _corners_from_edges(gray, refined, K, dist, reach_px)
-        if found is None or np.max(np.linalg.norm(found - c, axis=1)) > 2.0:
-            return c
-        refined = found
-    return refined
+def refine_detections(
+    gray: np.ndarray,
+    dets: list[Detection],
+    K: np.ndarray,
+    dist: np.ndarray,
+    module_count: int = 8,
+) -> list[Detection]:
+    """The detections with edge-fitted corners, marked refined; each unchanged when its
+    refining fails. One call for all of a frame's markers."""
+    if not dets:
+        return []
+    corners, refined = refine_many(
+        gray, np.stack([d.corners_px for d in dets]), K, dist, module_count
+    )
+    return [
+        Detection(d.marker_id, c, refined=True) if ok else d
+        for d, c, ok in zip(dets, corners, refined, strict=True)
+    ]
 
 
 def refine_detection(
     gray: np.ndarray, det: Detection, K: np.ndarray, dist: np.ndarray, module_count: int = 8
 ) -> Detection:
     """The detection with edge-fitted corners, marked refined; unchanged when refining fails."""
-    corners = refine_corners(gray, det.corners_px, K, dist, module_count)
-    if np.array_equal(corners, det.corners_px):
-        return det
-    return Detection(det.marker_id, corners, refined=True)
+    return refine_detections(gray, [det], K, dist, module_count)[0]

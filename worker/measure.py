@@ -11,7 +11,7 @@ import numpy as np
 from db.site import Camera, Pair, Site
 from worker.calibration import Calibration
 from worker.detect import Detection, detect, make_detector, to_gray
-from worker.edges import refine_detection
+from worker.edges import refine_detections
 from worker.geometry import (
     MARKER_TO_LOCAL,
     camera_rotation,
@@ -170,11 +170,10 @@ class CameraMeasurer:
         detections = self.tracker.detect(gray) if self.tracker else detect(self.detector, gray)
         if self.corners == "edges":
             K, dist = self.calibration.K, self.calibration.dist
+            mine = [d for d in detections if d.marker_id in self.expected_ids]
+            refined = iter(refine_detections(gray, mine, K, dist, self.module_count))
             detections = [
-                refine_detection(gray, d, K, dist, self.module_count)
-                if d.marker_id in self.expected_ids
-                else d
-                for d in detections
+                next(refined) if d.marker_id in self.expected_ids else d for d in detections
             ]
         by_id: dict[int, list[Detection]] = {}
         for d in detections:

@@ -317,6 +317,14 @@ def _joint_starts(jacket: MarkerPose, topside: MarkerPose, turn: np.ndarray) -> 
     return starts
 
 
+# Levenberg-Marquardt has converged when a step moves no unknown by more than this (rad, m):
+# a tenth of a micrometre at the marker, a thousandth of the corner noise's effect. Near the
+# minimum the steps shrink quadratically (1e-4, 1e-6, 1e-8 ...), and the ones after it no longer
+# lower the cost: without this bound they ran the iterations out (measured: 11 evaluations per
+# start, 5 of them rejected steps of 1e-10).
+LM_STEP_TOL = 1e-7
+
+
 def _levenberg_marquardt(x: np.ndarray, residual_and_jacobian, iterations: int):
     lam = 1e-3
     r, J = residual_and_jacobian(x)
@@ -324,13 +332,13 @@ def _levenberg_marquardt(x: np.ndarray, residual_and_jacobian, iterations: int):
     for _ in range(iterations):
         H = J.T @ J
         step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), -(J.T @ r))
+        if float(np.max(np.abs(step))) < LM_STEP_TOL:
+            break  # at the minimum: the step would change nothing that matters
         r_new, J_new = residual_and_jacobian(x + step)
         cost_new = float(r_new @ r_new)
         if cost_new < cost:
             x, r, J, cost = x + step, r_new, J_new, cost_new
             lam = max(lam / 10, 1e-9)
-            if np.max(np.abs(step)) < 1e-10:
-                break
         else:
             lam *= 10
     return cost, x, J
