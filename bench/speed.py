@@ -17,6 +17,9 @@ the scan). Three contents behind it:
   structure  the renderer's steelwork, gratings, ladders, wave-textured sea and rust;
   photos     the real photographs of ../shared/data/real (OpenCV's samples: desks, chessboards,
              ChArUco boards), tiled at their own scale.
+The tracker is the live worker's (worker.measure.EDGES_TRACKING: halved crops for big markers, one
+learned threshold window, the edge corners after it); beside it the same with every window in
+every crop, and with every crop at full resolution as well.
 The baseline is OpenCV's DetectorParameters() as they come, on one thread, on the same frames;
 the issue measured it at 55 ms (1920x1080) and 218 ms (3840x2160) on real imagery, and the
 photos alone (no scene drawn over them) are timed beside those.
@@ -47,7 +50,7 @@ import numpy as np
 import worker.measure
 from db.site import Pair
 from worker.detect import Detection, detect, make_detector
-from worker.edges import refine_detection
+from worker.edges import refine_detections
 from worker.measure import CameraMeasurer
 from worker.sim.bundle import bundle_site, calibration_for, scene_markers, scene_panels
 from worker.sim.render import CameraRenderer, MarkerSpec, Pose
@@ -83,8 +86,10 @@ BUDGET_MS = 100.0  # 10 Hz
 PROCESSING_SHARE = 0.5  # processing adds at most 50 % to read+convert
 JPEG_FRAMES = 30
 TRACKERS = {
-    "tracker": TrackConfig(),  # the default: big markers in halved crops
-    "full-res crops": TrackConfig(crop_module_px=0.0),  # every crop at full resolution
+    # the live worker's, with edge corners: big markers in halved crops, one learned window
+    "tracker": worker.measure.EDGES_TRACKING,
+    "every window": TrackConfig(),  # every crop runs the whole set of threshold windows
+    "full-res crops": TrackConfig(crop_module_px=0.0),  # and at full resolution
 }
 
 
@@ -298,7 +303,7 @@ def ratios(size: str, content: str, n_frames: int, repeats: int) -> Ratios:
     K, dist, modules = measurer.calibration.K, measurer.calibration.dist, measurer.module_count
 
     def edges(gray: np.ndarray, dets: list[Detection]) -> list[Detection]:
-        return [refine_detection(gray, d, K, dist, modules) for d in dets]
+        return refine_detections(gray, dets, K, dist, modules)
 
     names = ["full default", *TRACKERS]
     mean_ms: dict[str, list[float]] = {n: [] for n in names}
@@ -344,7 +349,9 @@ def ratios(size: str, content: str, n_frames: int, repeats: int) -> Ratios:
         for n in names:
             mean_ms[n].append(float(np.mean(ms[n])))
             every[n].extend(ms[n])
-    stages = tracker_stages(TrackingDetector(make_detector(DICTIONARY), expected), frames)
+    stages = tracker_stages(
+        TrackingDetector(make_detector(DICTIONARY), expected, TRACKERS["tracker"]), frames
+    )
     return Ratios(
         size,
         content,
@@ -407,7 +414,7 @@ def timeline(size: str, n_frames: int, workdir: Path) -> Timeline:
     stage = {"edges": 0.0, "tracker": 0.0}
 
     def timed_edges(*args, **kwargs):
-        out, t = _ms(refine_detection, *args, **kwargs)
+        out, t = _ms(refine_detections, *args, **kwargs)
         stage["edges"] += t
         return out
 
@@ -426,7 +433,7 @@ def timeline(size: str, n_frames: int, workdir: Path) -> Timeline:
 
     cap, _, _ = FileSource(video).open()
     _progress(f"{size} timeline: timing")
-    worker.measure.refine_detection, tracker.detect = timed_edges, timed_detect
+    worker.measure.refine_detections, tracker.detect = timed_edges, timed_detect
     try:
         for k in range(n_frames):
             (ok, frame), read_ms = _ms(cap.read)
@@ -445,7 +452,7 @@ def timeline(size: str, n_frames: int, workdir: Path) -> Timeline:
             if k < JPEG_FRAMES:
                 jpegs.append(cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 95])[1])
     finally:
-        worker.measure.refine_detection = refine_detection
+        worker.measure.refine_detections = refine_detections
         del tracker.detect
         cap.release()
     to_bgr = [_ms(cv2.imdecode, b, cv2.IMREAD_COLOR) for b in jpegs]
@@ -497,16 +504,19 @@ def report_ratios(runs: list[Ratios], repeats: int, emit) -> None:
     )
     emit(
         f"{'size':<11}{'content':<11}{'full':>7}{'tracker':>9}{'p99':>7}{'ratio':>19}"
-        f"{'full-res':>10}{'ratio':>19}{'halved':>8}  corners px: vs full, after edges"
+        f"{'every window':>14}{'ratio':>19}{'full-res':>10}{'ratio':>19}{'halved':>8}"
+        "  corners px vs full, after edges: tracker (every window, full-res)"
     )
     for r in runs:
-        t, f = "tracker", "full-res crops"
+        t, e, f = "tracker", "every window", "full-res crops"
         emit(
             f"{r.size:<11}{r.content:<11}{np.median(r.mean_ms['full default']):7.1f}"
             f"{np.median(r.mean_ms[t]):9.2f}{r.p99_ms[t]:7.1f}{_spread(r.ratios(t)):>19}"
+            f"{np.median(r.mean_ms[e]):14.2f}{_spread(r.ratios(e)):>19}"
             f"{np.median(r.mean_ms[f]):10.2f}{_spread(r.ratios(f)):>19}"
             f"{100 * r.halved_share:7.0f}%  {r.corner_diff_px[t]:.3f}, {r.edges_diff_px[t]:.4f}"
-            f" (full-res {r.corner_diff_px[f]:.4f}, {r.edges_diff_px[f]:.4f})"
+            f" ({r.corner_diff_px[e]:.4f}, {r.edges_diff_px[e]:.4f};"
+            f" {r.corner_diff_px[f]:.4f}, {r.edges_diff_px[f]:.4f})"
             + (
                 f"; frames with other ids {r.id_mismatch_frames}"
                 if any(r.id_mismatch_frames.values())
@@ -516,7 +526,7 @@ def report_ratios(runs: list[Ratios], repeats: int, emit) -> None:
     emit(
         "-- accuracy: edge corners (worker.edges, the measurer's) against the renderer's "
         "projected corners, RMS px per marker, mean / max: from the full frame's detection, "
-        "from the tracker's, from full-resolution crops'"
+        "from the tracker's, from every window's, from full-resolution crops'"
     )
     for r in runs:
         emit(

@@ -22,7 +22,7 @@ from worker.geometry import (
 )
 from worker.pose import MarkerPose, solve_pair_joint, solve_pair_separate, solve_target
 from worker.targets import pair_target_corners_m
-from worker.track import TrackingDetector
+from worker.track import TrackConfig, TrackingDetector
 
 # joint: both targets solved as parallel planes; marker: each target alone, its IPPE ambiguity
 # resolved with priors; thesis: each marker alone with no memory, the lower-error IPPE solution
@@ -31,6 +31,12 @@ METHODS = ("joint", "marker", "thesis")
 CORNERS = ("edges", "subpix")
 # A confident normal is trusted as the prior for this many frames.
 PRIOR_FRAMES = 30
+# Tracking for edge corners: each crop runs the one threshold window that gave the whole set's
+# corners when last checked (every 15 frames), 2.4x cheaper than the whole set. Its corners
+# differ from the whole set's by up to 0.25 px when the set's pick flips, but the edge corners
+# start from them and end within 0.03 px (tests/test_track.py); offsets within 0.13 mm on the
+# speed bench's scene. With SUBPIX corners the crops run the whole set, as the full frame does.
+EDGES_TRACKING = TrackConfig(verify_every_frames=15)
 
 
 @dataclass(frozen=True)
@@ -118,7 +124,10 @@ class CameraMeasurer:
         self.expected_ids |= {s.marker for s in self.singles}
         # Live workers track each marker in a crop round its last place (worker/track.py) and
         # find new ones in cheap whole-frame scans; replay detects on the whole frame.
-        self.tracker = TrackingDetector(self.detector, self.expected_ids) if tracking else None
+        config = EDGES_TRACKING if corners == "edges" else TrackConfig()
+        self.tracker = (
+            TrackingDetector(self.detector, self.expected_ids, config) if tracking else None
+        )
         self.site_ids = {m for p in site.pairs for m in p.marker_ids}
         self.site_ids |= {s.marker for s in site.singles}  # every id the site knows
         self.foreign_ids = self.site_ids - self.expected_ids  # other cameras' markers

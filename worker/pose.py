@@ -303,6 +303,11 @@ def _in_plane_deg(R_CW: np.ndarray, R_CS: np.ndarray) -> float:
     return math.degrees(math.atan2(R_WS[1, 0], R_WS[0, 0]))
 
 
+def _close(a: np.ndarray, b: np.ndarray) -> bool:
+    """np.allclose(a, b, atol=1e-9) without its overhead (it runs for every pair)."""
+    return bool(np.all(np.abs(a - b) <= 1e-9 + 1e-5 * np.abs(b)))
+
+
 def _joint_starts(jacket: MarkerPose, topside: MarkerPose, turn: np.ndarray) -> list[np.ndarray]:
     """Initial (rvec, t_CW, d) for every IPPE candidate orientation of either marker."""
     d0 = relative_position(jacket.pose.R, jacket.pose.t, topside.pose.t)
@@ -312,7 +317,7 @@ def _joint_starts(jacket: MarkerPose, topside: MarkerPose, turn: np.ndarray) -> 
             R_W = cand.R if marker is jacket else cand.R @ turn.T
             rvec = cv2.Rodrigues(R_W)[0].reshape(3)
             t0 = cand.t if marker is jacket else cand.t - R_W @ d0
-            if not any(np.allclose(rvec, s[:3], atol=1e-9) for s in starts):
+            if not any(_close(rvec, s[:3]) for s in starts):
                 starts.append(np.concatenate([rvec, t0, d0]))
     return starts
 
@@ -323,22 +328,41 @@ def _joint_starts(jacket: MarkerPose, topside: MarkerPose, turn: np.ndarray) -> 
 # lower the cost: without this bound they ran the iterations out (measured: 11 evaluations per
 # start, 5 of them rejected steps of 1e-10).
 LM_STEP_TOL = 1e-7
+# Starts of the joint fit that come this near a minimum already found (rad, m) are taken to end
+# there: the basins of the mirrored orientations lie tenths of a radian apart.
+LM_MERGE_TOL = 1e-3
 
 
-def _levenberg_marquardt(x: np.ndarray, residual_and_jacobian, iterations: int):
+def _levenberg_marquardt(
+    x: np.ndarray, residual_and_jacobian, iterations: int, found: Sequence[tuple] = ()
+):
+    """(cost, x, J) at the minimum reached from x. found: minima (cost, x, J) reached from
+    other starts; a start that comes within LM_MERGE_TOL of one is in its basin, where the
+    steps converge quadratically onto it, and that minimum is returned as it is."""
     lam = 1e-3
     r, J = residual_and_jacobian(x)
     cost = float(r @ r)
+    n = len(x)
     for _ in range(iterations):
-        H = J.T @ J
-        step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), -(J.T @ r))
-        if float(np.max(np.abs(step))) < LM_STEP_TOL:
+        A = J.T @ J
+        A.flat[:: n + 1] *= 1.0 + lam  # H + lam diag(H), the diagonal a view
+        A.flat[:: n + 1] += lam * 1e-12
+        g = -(J.T @ r).reshape(-1, 1)
+        ok, step = cv2.solve(A, g, flags=cv2.DECOMP_CHOLESKY)  # A is positive definite
+        if not ok:
+            ok, step = cv2.solve(A, g, flags=cv2.DECOMP_SVD)
+        step = step.reshape(-1)
+        if float(np.abs(step).max()) < LM_STEP_TOL:
             break  # at the minimum: the step would change nothing that matters
-        r_new, J_new = residual_and_jacobian(x + step)
+        x_new = x + step
+        r_new, J_new = residual_and_jacobian(x_new)
         cost_new = float(r_new @ r_new)
         if cost_new < cost:
-            x, r, J, cost = x + step, r_new, J_new, cost_new
+            x, r, J, cost = x_new, r_new, J_new, cost_new
             lam = max(lam / 10, 1e-9)
+            for minimum in found:
+                if float(np.abs(x - minimum[1]).max()) < LM_MERGE_TOL:
+                    return minimum
         else:
             lam *= 10
     return cost, x, J
@@ -426,33 +450,38 @@ def _joint_fit(
     n_res, first_s = len(img), 2 * len(obj_w)  # residuals; the first of the topside's
     eps_rad = 1e-6
 
+    n_w = len(obj_w)
+    points = np.concatenate([obj_w, topside.obj_m @ turn.T])  # the topside's moved by d below
+    fixed_s = points[n_w:].copy()
+    n_x = 10 if free_turn else 9
+
     def residual_and_jacobian(x: np.ndarray):
         rvec, tvec, d = x[:3], x[3:6], x[6:9]
-        deg = turn_deg + (math.degrees(x[9]) if free_turn else 0.0)
-        T = yaw_matrix(deg)
-        obj_s = topside.obj_m @ T.T
-        proj, J6 = _project(np.concatenate([obj_w, obj_s + d]), rvec, tvec, K, dist)
+        if free_turn:
+            deg = turn_deg + math.degrees(x[9])
+            points[n_w:] = topside.obj_m @ yaw_matrix(deg).T + d
+        else:
+            points[n_w:] = fixed_s + d
+        proj, J6 = _project(points, rvec, tvec, K, dist)
         R = cv2.Rodrigues(rvec)[0]
-        Jd = np.zeros((n_res, 3))
-        Jd[first_s:] = J6[first_s:, 3:6] @ R
-        columns = [J6, Jd]
+        J = np.zeros((n_res, n_x))
+        J[:, :6] = J6
+        J[first_s:, 6:9] = J6[first_s:, 3:6] @ R
         if free_turn:
             step = math.degrees(eps_rad)
             dT = (yaw_matrix(deg + step) - yaw_matrix(deg - step)) / (2 * eps_rad)
             moved = (topside.obj_m @ dT.T) @ R.T  # d(point)/d(turn), per topside corner
             J_pts = J6[first_s:, 3:6].reshape(-1, 2, 3)
-            Jt = np.zeros((n_res, 1))
-            Jt[first_s:, 0] = np.einsum("nij,nj->ni", J_pts, moved).reshape(-1)
-            columns.append(Jt)
-        return proj - img, np.hstack(columns)
+            J[first_s:, 9] = np.einsum("nij,nj->ni", J_pts, moved).reshape(-1)
+        return proj - img, J
 
     starts = _joint_starts(jacket, topside, turn)
     if free_turn:
         starts = [np.append(x, 0.0) for x in starts]
-    solutions = sorted(
-        (_levenberg_marquardt(x, residual_and_jacobian, iterations) for x in starts),
-        key=lambda s: s[0],
-    )
+    found: list[tuple] = []
+    for x in starts:
+        found.append(_levenberg_marquardt(x, residual_and_jacobian, iterations, found))
+    solutions = sorted(found, key=lambda s: s[0])
     best_cost = solutions[0][0]
     normals = [cv2.Rodrigues(x[:3])[0][:, 2] for _, x, _ in solutions]
     rivals = [
