@@ -38,6 +38,10 @@ CORNER_SIGMA_FLOOR_PX = 0.05
 # RIVAL_ANGLE_DEG away) costs this many times more (sum of squares, the floor for the best).
 JOINT_COST_RATIO_CLEAR = 4.0
 RIVAL_ANGLE_DEG = 2.0
+# Candidate orientations of the two targets this close are one start of the joint fit: a
+# quarter of RIVAL_ANGLE_DEG, so two starts it merges could only end on minima that are no
+# rivals of each other.
+SAME_START_DEG = 0.5
 # A topside target turned in its plane this far from a whole quarter turn is mounted askew: when
 # the quarter-turn fit finds the planes not parallel, a joint fit with the turn as a tenth
 # unknown (a plate turned on its mounting is still parallel) picks the orientation of the
@@ -303,22 +307,27 @@ def _in_plane_deg(R_CW: np.ndarray, R_CS: np.ndarray) -> float:
     return math.degrees(math.atan2(R_WS[1, 0], R_WS[0, 0]))
 
 
-def _close(a: np.ndarray, b: np.ndarray) -> bool:
-    """np.allclose(a, b, atol=1e-9) without its overhead (it runs for every pair)."""
-    return bool(np.all(np.abs(a - b) <= 1e-9 + 1e-5 * np.abs(b)))
+def _rotation_deg(A: np.ndarray, B: np.ndarray) -> float:
+    """The angle of the rotation between two orientations, degrees."""
+    c = (float(np.trace(A.T @ B)) - 1.0) / 2.0
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
 def _joint_starts(jacket: MarkerPose, topside: MarkerPose, turn: np.ndarray) -> list[np.ndarray]:
-    """Initial (rvec, t_CW, d) for every IPPE candidate orientation of either marker."""
+    """Initial (rvec, t_CW, d) for every IPPE candidate orientation of either marker; a
+    candidate within SAME_START_DEG of one already taken (the two targets are parallel, so
+    each one's best usually agrees with the other's) starts nothing new."""
     d0 = relative_position(jacket.pose.R, jacket.pose.t, topside.pose.t)
-    starts = []
+    starts, taken = [], []
     for marker in (jacket, topside):
         for cand in (marker.best, marker.other):
             R_W = cand.R if marker is jacket else cand.R @ turn.T
+            if any(_rotation_deg(R_W, R) < SAME_START_DEG for R in taken):
+                continue
             rvec = cv2.Rodrigues(R_W)[0].reshape(3)
             t0 = cand.t if marker is jacket else cand.t - R_W @ d0
-            if not any(_close(rvec, s[:3]) for s in starts):
-                starts.append(np.concatenate([rvec, t0, d0]))
+            taken.append(R_W)
+            starts.append(np.concatenate([rvec, t0, d0]))
     return starts
 
 
