@@ -679,7 +679,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--track",
         action="store_true",
-        help="detect markers as `topside worker --track` does: in crops round each marker's "
+        help="detect markers as `topside worker` does (its default): in crops round each marker's "
         "last place, new ones by a scan spread over frames (worker/track.py); default: the "
         "whole frame",
     )

@@ -98,7 +98,7 @@ def replay(
     tracking: bool = False,
 ) -> int:
     """Writes one row per frame and pair seen; returns the number of rows. With tracking, each
-    camera's markers are detected as `topside worker --track` does (worker/track.py).
+    camera's markers are detected as `topside worker` does by default (worker/track.py).
 
     Single markers (thesis F.2), when the site has any, go to singles_path(out). With `cones`
     (ConeTracker options, {} for the defaults) `out` gets the tracked cones, one row per epoch

@@ -104,9 +104,9 @@ def test_workers_to_hub_to_store_with_replay_values_and_a_killed_worker(bundle, 
         assert stop(w) == 0, f"{c}: {w.stderr.read()}"
     assert sqlite_utils.Database(store)["pair_measurements"].count == expected
 
-    # The same values as `topside replay` of the same frames.
+    # The same values as `topside replay --track` (the workers' detection) of the same frames.
     replayed = tmp_path / "replay.csv"
-    assert topside("replay", bundle, "--out", replayed).returncode == 0
+    assert topside("replay", bundle, "--out", replayed, "--track").returncode == 0
     want = {
         (r["camera"], int(r["frame"])): [float(r[k]) for k in ("dx_m", "dy_m", "dz_m")]
         for r in csv.DictReader(replayed.open())

@@ -162,7 +162,9 @@ def test_fast_file_publishes_what_replay_measures_and_stops_on_sigterm(bundle, t
     proc = start_worker(site, "--rate", "fast", env={"NOTIFY_SOCKET": notify.address})
     try:
         expected: list = []
-        _replay_pairs(bundle, tmp_path / "r.csv", "joint", "edges", [CAMERA], None, expected)
+        _replay_pairs(
+            bundle, tmp_path / "r.csv", "joint", "edges", [CAMERA], None, expected, tracking=True
+        )
         n = len({m.frame for m in expected})
         assert n >= 15
         sub.until(lambda: any(m.body["state"] == "ended" for m in sub.health()[2:]), 30, proc)

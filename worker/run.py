@@ -582,11 +582,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--method", choices=METHODS, default="joint", help="pose method")
     parser.add_argument("--corners", choices=CORNERS, default="edges", help="corner method")
-    parser.add_argument(
+    detection = parser.add_mutually_exclusive_group()
+    detection.add_argument(
         "--track",
+        dest="track",
         action="store_true",
-        help="find each marker in a crop round its last place and new ones in cheap scans "
-        "(faster on large frames; unknown ids seen up to 51 frames later)",
+        default=True,
+        help="the default: find each marker in a crop round its last place and new ones in "
+        "cheap scans spread over frames (worker/track.py; an id the site does not expect is "
+        "seen up to 51 frames later)",
+    )
+    detection.add_argument(
+        "--full-frame",
+        dest="track",
+        action="store_false",
+        help="detect on every whole frame, as `topside replay` does by default (1.8x the CPU "
+        "of tracking on the simulator's 960x540 scenes)",
     )
 
 
