@@ -486,13 +486,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--hub-latency-ms", type=float, help="the hub's --latency-ms (default: the hub's own)"
     )
-    p.add_argument("--track", action="store_true", help="workers with --track")
+    p.add_argument(
+        "--full-frame", action="store_true", help="workers with --full-frame (default: tracking)"
+    )
     args = p.parse_args(argv)
     result = {}
     sections = args.sections.split(",")
     extra = {
         "hub": [] if args.hub_latency_ms is None else ["--latency-ms", f"{args.hub_latency_ms:g}"],
-        "worker": ["--track"] if args.track else [],
+        "worker": ["--full-frame"] if args.full_frame else [],
     }
     if "ingest" in sections:
         log(f"[ingest] 8 cameras at {args.factor:g} x {LIVE_HZ:g} Hz for {args.seconds:g} s")

@@ -79,9 +79,12 @@ def _edge_points(
     lo_side = profile[:, :ends].mean(axis=1)
     hi_side = profile[:, -ends:].mean(axis=1)
     contrast = hi_side - lo_side
-    q = (profile - lo_side[:, None]) / np.where(np.abs(contrast) < 1e-9, 1.0, contrast)[:, None]
+    q = profile  # normalised in place: 0 on the low plateau, 1 on the high
+    q -= lo_side[:, None]
+    q /= np.where(np.abs(contrast) < 1e-9, 1.0, contrast)[:, None]
+    np.clip(q, -0.2, 1.2, out=q)
     step_px = np.repeat(2 * reach / (steps - 1), SAMPLES_PER_EDGE)  # per profile
-    area = np.trapezoid(np.clip(q, -0.2, 1.2), axis=1) * step_px
+    area = (q.sum(axis=1) - 0.5 * (q[:, 0] + q[:, -1])) * step_px  # the trapezoid rule
     pos = (np.repeat(reach, SAMPLES_PER_EDGE) - area).reshape(-1, SAMPLES_PER_EDGE)
     strength = np.abs(contrast).reshape(-1, SAMPLES_PER_EDGE)
     # Keep only clean steps: enough contrast, and the edge well inside the profile.
@@ -92,18 +95,20 @@ def _edge_points(
     return base + pos[..., None] * normal[:, None, :], keep
 
 
-def _line_normals(points: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Total least squares lines n.x = c through each row's kept points: the normal of the
-    least spread (the smallest principal axis, as an SVD of the centred points gives it up to
-    its sign), (rows, 2), and c (rows,)."""
-    w = keep[..., None].astype(np.float64)
-    centre = (points * w).sum(axis=1) / np.maximum(w.sum(axis=1), 1.0)
-    d = (points - centre[:, None, :]) * w
-    sxx, syy = (d[..., 0] ** 2).sum(axis=1), (d[..., 1] ** 2).sum(axis=1)
-    sxy = (d[..., 0] * d[..., 1]).sum(axis=1)
+def _line_normals(
+    px: np.ndarray, py: np.ndarray, keep: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Total least squares lines n.x = c through each row's kept points (x and y apart,
+    (rows, n) each): the normal of the least spread (the smallest principal axis, as an SVD of
+    the centred points gives it up to its sign), (rows, 2), and c (rows,)."""
+    w = keep.astype(np.float64)
+    count = np.maximum(w.sum(axis=1), 1.0)
+    cx, cy = (px * w).sum(axis=1) / count, (py * w).sum(axis=1) / count
+    dx, dy = (px - cx[:, None]) * w, (py - cy[:, None]) * w
+    sxx, syy, sxy = (dx * dx).sum(axis=1), (dy * dy).sum(axis=1), (dx * dy).sum(axis=1)
     theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # the direction of the most spread
-    n = np.stack([-np.sin(theta), np.cos(theta)], axis=1)
-    return n, (n * centre).sum(axis=1)
+    nx, ny = -np.sin(theta), np.cos(theta)
+    return np.stack([nx, ny], axis=1), nx * cx + ny * cy
 
 
 def _enough(keep: np.ndarray) -> np.ndarray:
@@ -116,15 +121,16 @@ def _fit_lines(points: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.nda
     holds, refitted without the points that lie off them (something dark in the quiet zone
     along part of an edge); and per marker whether every one of its lines kept enough points
     (m,), its lines being meaningless where not."""
+    px, py = np.ascontiguousarray(points[..., 0]), np.ascontiguousarray(points[..., 1])
     valid, ok = keep, _enough(keep)
     for _ in range(2):
-        n, c = _line_normals(points, keep)
-        dev = (points * n[:, None, :]).sum(axis=2) - c[:, None]
+        n, c = _line_normals(px, py, keep)
+        dev = px * n[:, 0, None] + py * n[:, 1, None] - c[:, None]
         spread = np.abs(dev - _median(dev, keep)[:, None])
         mad = _median(spread, keep)
         keep = valid & (np.abs(dev) <= np.maximum(3.0 * 1.4826 * mad, OUTLIER_FLOOR)[:, None])
         ok &= _enough(keep)
-    n, c = _line_normals(points, keep)
+    n, c = _line_normals(px, py, keep)
     return n, c, ok
 
 
