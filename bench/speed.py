@@ -51,7 +51,7 @@ import worker.measure
 from db.site import Pair
 from worker.detect import Detection, detect, make_detector
 from worker.edges import refine_detections
-from worker.measure import CameraMeasurer
+from worker.measure import CameraMeasurer, edge_corners
 from worker.sim.bundle import bundle_site, calibration_for, scene_markers, scene_panels
 from worker.sim.render import CameraRenderer, MarkerSpec, Pose
 from worker.sim.scenarios import DICTIONARY, H_M, SCENARIOS, CameraModel, scaled_hd
@@ -241,6 +241,7 @@ class Ratios:
     stages_ms: dict[str, float]  # the default tracker's time per frame, by stage
     halved_share: float  # crops detected halved, of all crops
     truth_px: dict[str, tuple[float, float]]  # edge corners' RMS error vs the renderer: mean, max
+    rechecked: dict[str, int]  # crops detected again (whole window set) after their edges failed
 
     def ratios(self, name: str) -> np.ndarray:
         full = np.array(self.mean_ms["full default"])
@@ -311,6 +312,7 @@ def ratios(size: str, content: str, n_frames: int, repeats: int) -> Ratios:
     diff = {n: 0.0 for n in TRACKERS}
     edges_diff = {n: 0.0 for n in TRACKERS}
     mismatch = {n: 0 for n in TRACKERS}
+    rechecked = {n: 0 for n in TRACKERS}
     errors: dict[str, list[float]] = {n: [] for n in ["full frame", *TRACKERS]}
     halved = crops = 0
     for r in range(repeats):
@@ -340,7 +342,11 @@ def ratios(size: str, content: str, n_frames: int, repeats: int) -> Ratios:
                     continue
                 for a, b in zip(dets, whole, strict=True):
                     diff[name] = max(diff[name], float(np.abs(a.corners_px - b.corners_px).max()))
-                dets_edges = edges(gray, dets)
+                # as the measurer does: a marker whose edges fail, from a one-window crop, is
+                # detected again with the whole set (TrackingDetector.recheck)
+                before = trackers[name].stats.retries
+                dets_edges = edge_corners(gray, dets, K, dist, modules, trackers[name])
+                rechecked[name] += trackers[name].stats.retries - before
                 _score(errors[name], dets_edges, truth)
                 for a, b in zip(dets_edges, whole_edges, strict=True):
                     if a.refined and b.refined:
@@ -364,6 +370,7 @@ def ratios(size: str, content: str, n_frames: int, repeats: int) -> Ratios:
         stages,
         halved / max(crops, 1),
         {n: (float(np.mean(v)), float(np.max(v))) for n, v in errors.items() if v},
+        rechecked,
     )
 
 
@@ -526,12 +533,16 @@ def report_ratios(runs: list[Ratios], repeats: int, emit) -> None:
     emit(
         "-- accuracy: edge corners (worker.edges, the measurer's) against the renderer's "
         "projected corners, RMS px per marker, mean / max: from the full frame's detection, "
-        "from the tracker's, from every window's, from full-resolution crops'"
+        "from the tracker's, from every window's, from full-resolution crops'; and how many "
+        "of the tracker's markers were detected again with every window after their edges "
+        "failed (the measurer's recheck: the errors here are after it, the table's corners vs full "
+        "before it)"
     )
     for r in runs:
         emit(
             f"{r.size:<11}{r.content:<11}"
             + "".join(f"{m:9.4f} /{x:7.4f}" for m, x in r.truth_px.values())
+            + f"   rechecked {r.rechecked['tracker']} of {r.frames} frames' markers"
         )
     emit(
         "-- the tracker's time per frame by stage, ms (a run of its own, timers wrapped): crops "

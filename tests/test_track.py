@@ -344,3 +344,49 @@ def test_with_halved_crops_the_measurer_measures_within_half_a_millimetre(tmp_pa
         assert [p.pair for p in got.pairs] == [p.pair for p in want.pairs] == [cam.pair]
         for a, b in zip(got.pairs, want.pairs, strict=True):
             assert np.abs(a.offset_m - b.offset_m).max() < 5e-4, (k, a.offset_m, b.offset_m)
+
+
+def test_recheck_redetects_a_one_window_crop_with_the_whole_set(detector):
+    """CameraMeasurer asks again for the markers whose edge corners failed; a crop that ran one
+    learned window is detected again with every window (the full frame's corners), and its
+    track learns its window again; markers of whole-set crops are not redone."""
+    tracker = TrackingDetector(make_detector(), EXPECTED, TrackConfig(verify_every_frames=15))
+    for _k, gray in _frames(_scene(_paths()), 4):
+        tracker.detect(gray)
+    one_window = {t.marker_id for t in tracker.tracks if t.window_px is not None}
+    assert one_window, "no track learned a window"
+    marker = min(one_window)
+    assert marker in tracker._one_window  # its crop ran that window in this last frame
+    again = tracker.recheck(gray, [marker])
+    assert list(again) == [marker]
+    want = next(d for d in detect(detector, gray) if d.marker_id == marker)
+    assert np.abs(again[marker].corners_px - want.corners_px).max() < CORNER_TOL_PX
+    track = next(t for t in tracker.tracks if t.marker_id == marker)
+    assert track.window_px is None and np.array_equal(track.corners_px, again[marker].corners_px)
+    assert tracker.recheck(gray, [marker]) == {}  # once a frame
+    whole = TrackingDetector(make_detector(), EXPECTED)  # every crop runs every window
+    for _k, gray in _frames(_scene(_paths()), 4):
+        whole.detect(gray)
+    assert whole.recheck(gray, list(EXPECTED)) == {}
+
+
+def test_edge_corners_recheck_a_tracked_marker_whose_corner_closed_elsewhere(detector):
+    """The failure seen at 3840x2160 (one corner of a one-window crop 6 px out, in 1 frame of
+    75): the edges cannot be fitted near such corners, and the measurer's edge_corners has the
+    tracker detect the marker again with every window, then fits its edges."""
+    from worker.measure import edge_corners
+
+    tracker = TrackingDetector(make_detector(), EXPECTED, TrackConfig(verify_every_frames=15))
+    for _k, gray in _frames(_scene(_paths()), 4):
+        dets = tracker.detect(gray)
+    marker = min(t.marker_id for t in tracker.tracks if t.window_px is not None)
+    off = np.array([[0.0, 0.0], [0.0, 0.0], [6.0, 0.0], [0.0, 0.0]])
+    bad = [Detection(d.marker_id, d.corners_px + off) if d.marker_id == marker else d for d in dets]
+    modules = detector.getDictionary().markerSize + 2
+    alone = edge_corners(gray, bad, K, np.zeros(5), modules)  # no tracker: left as it came
+    assert not next(d for d in alone if d.marker_id == marker).refined
+    fixed = next(d for d in edge_corners(gray, bad, K, np.zeros(5), modules, tracker)
+                 if d.marker_id == marker)  # fmt: skip
+    want = refine_detection(gray, next(d for d in detect(detector, gray) if d.marker_id == marker),
+                            K, np.zeros(5), modules)  # fmt: skip
+    assert fixed.refined and np.abs(fixed.corners_px - want.corners_px).max() < EDGES_TOL_PX

@@ -39,6 +39,29 @@ PRIOR_FRAMES = 30
 EDGES_TRACKING = TrackConfig(verify_every_frames=15)
 
 
+def edge_corners(
+    gray: np.ndarray,
+    dets: list[Detection],
+    K: np.ndarray,
+    dist: np.ndarray,
+    module_count: int,
+    tracker: TrackingDetector | None = None,
+) -> list[Detection]:
+    """The detections with corners from their edges (worker.edges). With the tracker that
+    found them: a marker whose edges could not be fitted near its corners, from a crop that ran
+    one learned window, is detected again with the whole set of windows and refined again."""
+    refined = refine_detections(gray, dets, K, dist, module_count)
+    if tracker is None:
+        return refined
+    again = tracker.recheck(gray, [d.marker_id for d in refined if not d.refined])
+    if not again:
+        return refined
+    ids = list(again)
+    redone = refine_detections(gray, [again[i] for i in ids], K, dist, module_count)
+    fixed = dict(zip(ids, redone, strict=True))
+    return [d if d.refined else fixed.get(d.marker_id, d) for d in refined]
+
+
 @dataclass(frozen=True)
 class PairMeasurement:
     t_s: float
@@ -180,9 +203,10 @@ class CameraMeasurer:
         if self.corners == "edges":
             K, dist = self.calibration.K, self.calibration.dist
             mine = [d for d in detections if d.marker_id in self.expected_ids]
-            refined = iter(refine_detections(gray, mine, K, dist, self.module_count))
+            refined = edge_corners(gray, mine, K, dist, self.module_count, self.tracker)
+            by_marker = iter(refined)
             detections = [
-                next(refined) if d.marker_id in self.expected_ids else d for d in detections
+                next(by_marker) if d.marker_id in self.expected_ids else d for d in detections
             ]
         by_id: dict[int, list[Detection]] = {}
         for d in detections:

@@ -240,6 +240,9 @@ class TrackingDetector:
         self._missing_since: dict[int, int] = {}  # expected id -> first frame without it
         self._pyramid: list[np.ndarray] = []  # this frame halved 0, 1, 2 ... times
         self._pyramid_frame = -1
+        # This frame's crops that ran one learned window: marker id -> (box, halvings, the
+        # predicted corners, the corners before this frame), for recheck.
+        self._one_window: dict[int, tuple[Box, int, np.ndarray, np.ndarray]] = {}
 
     # ------------------------------------------------------------ geometry of the scan
 
@@ -421,6 +424,7 @@ class TrackingDetector:
             self._setup(w, h)
         self.frame += 1
         self.stats = FrameStats()
+        self._one_window = {}
         found = self._track(gray)
         self._scan(gray, found)
         found.sort(key=lambda d: (d.marker_id, d.corners_px[0, 1], d.corners_px[0, 0]))
@@ -457,6 +461,10 @@ class TrackingDetector:
             near = [predicted[k] for k in members]
             dets = self._whole(gray, self._detect_in(gray, box, params, halved, near), box)
             self._assign(dets, members, predicted, seen)
+            if window is not None:
+                for k in members:
+                    t = self.tracks[k]
+                    self._one_window[t.marker_id] = (box, halved, predicted[k], t.corners_px)
             if window is None:
                 self._learn(gray, box, [k for k in members if k in seen], seen, halved, near)
             _add_new(found, dets)
@@ -495,6 +503,37 @@ class TrackingDetector:
             if not any(t.misses == 0 and _same_marker(d, t.detection) for t in kept):
                 self._start(d)
         return found
+
+    def recheck(self, gray: np.ndarray, marker_ids: Iterable[int]) -> dict[int, Detection]:
+        """The markers of this frame (the last detect) whose corners the caller doubts (the
+        edge corners could not be fitted near them), detected again in the same crop with the
+        detector's whole set of threshold windows, where the crop ran one learned window:
+        one window can now and then close a corner onto something dark beside the marker (seen
+        at 3840x2160: a corner 6 px out, in 1 of 75 frames). The track takes the new corners
+        and learns its window again on the next frame. Marker id -> new detection; markers
+        rechecked and not found again, or not from a one-window crop, are left out."""
+        out: dict[int, Detection] = {}
+        for marker_id in set(marker_ids):
+            entry = self._one_window.pop(marker_id, None)
+            tracks = [t for t in self.tracks if t.marker_id == marker_id and t.misses == 0]
+            if entry is None or len(tracks) != 1:
+                continue
+            box, halved, predicted, before = entry
+            t = tracks[0]
+            dets = self._whole(
+                gray, self._detect_in(gray, box, self._params, halved, [predicted]), box
+            )
+            same = [d for d in dets if d.marker_id == marker_id]
+            if not same:
+                continue
+            det = min(same, key=lambda d: _centre_gap_px(d.corners_px, predicted))
+            if _centre_gap_px(det.corners_px, predicted) >= max(_side_px(before), 1.0):
+                continue
+            t.velocity_px = _centre(det.corners_px) - _centre(before)
+            t.corners_px, t.window_px = det.corners_px, None
+            self.stats.retries += 1
+            out[marker_id] = det
+        return out
 
     def _due(self, t: _Track) -> bool:
         every = self.config.verify_every_frames
