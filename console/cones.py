@@ -28,7 +28,7 @@ from console.filters import ConstantVelocity, RunningAverage
 from console.fusion import fuse
 from console.rigid import derived_offsets, derived_sigma_m, planar_motion, tilt_deg
 from db.site import Cone, Site
-from worker.geometry import yaw_matrix
+from worker.geometry import is_symmetric, yaw_matrix
 
 FILTERS = ("kalman", "average", "none")
 FUSIONS = ("information", "axes")
@@ -171,7 +171,7 @@ def usable(m: Measurement) -> bool:
     C = np.asarray(m.cov_m2, dtype=np.float64)
     if x.shape != (3,) or C.shape != (3, 3) or not np.all(np.isfinite(x)):
         return False
-    if np.abs(x).max() > MAX_OFFSET_M or not np.all(np.isfinite(C)) or not np.allclose(C, C.T):
+    if np.abs(x).max() > MAX_OFFSET_M or not np.all(np.isfinite(C)) or not is_symmetric(C):
         return False
     try:
         np.linalg.cholesky(C)

@@ -110,3 +110,10 @@ def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
     b = np.asarray(b, dtype=np.float64)
     c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def is_symmetric(C: np.ndarray) -> bool:
+    """np.allclose(C, C.T) (the same tolerances) without its overhead: the hub checks every
+    measurement's covariance, twice (profiled at 10x the live load of 8 cameras: allclose was
+    the hub's largest cost)."""
+    return bool(np.all(np.abs(C - C.T) <= 1e-8 + 1e-5 * np.abs(C.T)))

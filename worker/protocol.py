@@ -15,6 +15,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from worker.geometry import is_symmetric
+
 SCHEMA_VERSION = 1
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # a snapshot JPEG fits; anything larger is refused
 MAX_TOPIC_BYTES = 128
@@ -237,7 +239,7 @@ def _offset_and_covariance(p: dict, where: str) -> None:
     if max(abs(float(x)) for x in p["offset_m"]) > MAX_OFFSET_M:
         raise ProtocolError(f"{where}: field offset_m beyond {MAX_OFFSET_M:g} m")
     C = np.array(p["cov_m2"], dtype=np.float64).reshape(3, 3)
-    if not np.allclose(C, C.T):
+    if not is_symmetric(C):
         raise ProtocolError(f"{where}: field cov_m2 is not symmetric")
     try:
         np.linalg.cholesky(C)
