@@ -4,9 +4,12 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from worker.geometry import (
     camera_rotation,
+    is_symmetric,
     local_to_vessel,
     marker_size_px,
     marker_to_local,
@@ -70,3 +73,19 @@ def test_camera_rotation_axes():
     assert forward[2] == pytest.approx(-math.sin(math.radians(10)))  # pitched down
     np.testing.assert_allclose(forward[:2] / np.linalg.norm(forward[:2]), [-1, 0], atol=1e-12)
     np.testing.assert_allclose(yaw_matrix(90.0) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(st.floats(-1e3, 1e3, allow_nan=False), min_size=9, max_size=9),
+    st.floats(0.0, 1e-3),
+    st.sampled_from([1e-12, 1e-6, 1.0]),
+)
+def test_is_symmetric_is_allclose_of_the_transpose(values, skew, scale):
+    """The hub's fast symmetry check answers as np.allclose(C, C.T) does, near its tolerance
+    too (a symmetric matrix pushed off by a little, at tiny and at unit scales)."""
+    A = np.array(values).reshape(3, 3) * scale
+    C = (A + A.T) / 2
+    C[0, 1] += skew * scale
+    assert is_symmetric(C) == bool(np.allclose(C, C.T))
+    assert is_symmetric(C + C.T)
