@@ -25,6 +25,7 @@ from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, ProgressBar, Static
 
+from console.rules import words
 from console.view import (
     STALE_S,
     ConeGeometry,
@@ -36,7 +37,6 @@ from console.view import (
     heading,
     request,
     vertical_bar,
-    words,
 )
 
 REDRAW_S = 0.2

@@ -38,6 +38,23 @@ JUMP_WINDOW_S = 2.0
 JUMP_SPAN_S = 1.0  # ... from the first to the last of them, at least
 
 
+def words(dx_m: float, dy_m: float) -> tuple[str, str]:
+    """The crew's words for a horizontal offset (x to port, y astern): two short phrases, as
+    the console's panels and the DO NOT LOWER alarm say them."""
+    # What rounds to 0.00 m has no side: "0.00 m to starboard" would send someone the wrong way.
+    side = (
+        "centred port/stbd"
+        if round(abs(dx_m), 2) == 0
+        else f"{abs(dx_m):.2f} m to {'port' if dx_m >= 0 else 'starboard'}"
+    )
+    fore = (
+        "centred fore/aft"
+        if round(abs(dy_m), 2) == 0
+        else f"{abs(dy_m):.2f} m {'astern' if dy_m >= 0 else 'ahead'}"
+    )
+    return side, fore
+
+
 def camera_conditions(
     camera: str, health: dict | None, lost: bool, silent_s: float | None, uptime_s: float
 ) -> list[Condition]:
@@ -200,8 +217,7 @@ def cone_conditions(
     coming_down = descent_mps is not None and descent_mps > LOWERING_MPS
     low = state.clearance_m < LOWER_ALWAYS_M or (state.clearance_m < LOWER_WATCH_M and coming_down)
     if low and horizontal > tolerance_m and not state.entered:
-        side = f"{abs(dx):.2f} m to {'port' if dx >= 0 else 'starboard'}"
-        fore = f"{abs(dy):.2f} m {'astern' if dy >= 0 else 'ahead'}"
+        side, fore = words(dx, dy)
         out.append(
             Condition(
                 f"do-not-lower.{cone}", HIGH,

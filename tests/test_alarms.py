@@ -82,7 +82,9 @@ def _state(dx, dy, dz, quality="fused", sigma=0.005):
 
 def test_do_not_lower_names_the_cone_and_the_offset():
     found = cone_conditions("B", _state(0.31, 0.0, 1.5), 0.1, 0.15, 60.0, 0.1)
-    assert [c.text for c in found] == ["DO NOT LOWER: cone B 0.31 m to port, 0.00 m astern"]
+    assert [c.text for c in found] == ["DO NOT LOWER: cone B 0.31 m to port, centred fore/aft"]
+    found = cone_conditions("D", _state(0.002, -0.3, 1.5), 0.1, 0.15, 60.0, 0.1)
+    assert [c.text for c in found] == ["DO NOT LOWER: cone D centred port/stbd, 0.30 m ahead"]
     assert cone_conditions("B", _state(0.31, 0.0, 2.5), 0.1, 0.15, 60.0, 0.1) == []  # high
     assert cone_conditions("B", _state(0.05, 0.0, 1.5), 0.1, 0.15, 60.0, 0.1) == []  # inside
     # moved over the jacket at its height, or its descent not known yet: not being lowered

@@ -18,6 +18,7 @@ import sqlite_utils
 
 from console.app import TopsideConsole
 from console.export import verify_export
+from console.rules import words
 from console.view import (
     ConeGeometry,
     ConeView,
@@ -26,7 +27,6 @@ from console.view import (
     bullseye,
     cone_view,
     vertical_bar,
-    words,
 )
 from db.site import parse_site
 from tests.test_live import free_port, live_site, spawn, wait_rows  # noqa: F401 (spawn: fixture)
