@@ -303,9 +303,6 @@ def ratios(size: str, content: str, n_frames: int, repeats: int) -> Ratios:
     expected = measurer.expected_ids
     K, dist, modules = measurer.calibration.K, measurer.calibration.dist, measurer.module_count
 
-    def edges(gray: np.ndarray, dets: list[Detection]) -> list[Detection]:
-        return refine_detections(gray, dets, K, dist, modules)
-
     names = ["full default", *TRACKERS]
     mean_ms: dict[str, list[float]] = {n: [] for n in names}
     every: dict[str, list[float]] = {n: [] for n in names}
@@ -333,7 +330,7 @@ def ratios(size: str, content: str, n_frames: int, repeats: int) -> Ratios:
             halved += trackers["tracker"].stats.halved
             crops += trackers["tracker"].stats.crops
             whole = detect(reference, gray)
-            whole_edges = edges(gray, whole)
+            whole_edges = edge_corners(gray, whole, K, dist, modules)
             truth = renderer.marker_corners_px(k / FPS)
             _score(errors["full frame"], whole_edges, truth)
             for name, dets in got.items():
