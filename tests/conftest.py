@@ -7,6 +7,15 @@ import pytest
 REAL_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_fit() -> None:
+    """The joint fit compiled (or loaded from its cache) before any test starts a worker: on a
+    fresh clone a compile takes seconds, and workers started at once would each compile it."""
+    from worker import jointfit
+
+    jointfit.warm_up()
+
+
 @pytest.fixture(scope="session")
 def real_data() -> Path:
     """The real-data folder; a missing folder is a failure, never a skip."""

@@ -26,6 +26,10 @@ SAMPLES_ACROSS = round(2 * MAX_REACH_PX / MAX_STEP_PX) + 1
 # Edge points off the fitted line by more than 3 robust sigmas are dropped; in normalised image
 # coordinates, so this floor (about 0.05 px at f = 1000 px) keeps clean edges whole.
 OUTLIER_FLOOR = 5e-5
+_ALONG = np.linspace(END_MARGIN, 1 - END_MARGIN, SAMPLES_PER_EDGE)  # where the profiles sit
+_ACROSS = np.linspace(-1.0, 1.0, SAMPLES_ACROSS)  # a profile's samples, in reaches
+_NEXT = [1, 2, 3, 0]  # corner i + 1 (np.roll(c, -1, axis=1), cheaper)
+_PREVIOUS = [3, 0, 1, 2]  # corner i - 1
 
 
 def _normalised(points_px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -58,11 +62,10 @@ def _edge_points(
     along = b - a
     u = along / np.linalg.norm(along, axis=1, keepdims=True)
     normal = np.stack([-u[:, 1], u[:, 0]], axis=1)  # (4m, 2)
-    s = np.linspace(END_MARGIN, 1 - END_MARGIN, SAMPLES_PER_EDGE)
     steps = SAMPLES_ACROSS
     reach = np.repeat(reach_px, 4)  # per edge
-    offsets = reach[:, None] * np.linspace(-1.0, 1.0, steps)[None, :]  # (4m, steps)
-    base = a[:, None, :] + s[None, :, None] * along[:, None, :]  # (4m, n, 2)
+    offsets = reach[:, None] * _ACROSS[None, :]  # (4m, steps)
+    base = a[:, None, :] + _ALONG[None, :, None] * along[:, None, :]  # (4m, n, 2)
     # The sample grid, x and y apart (remap takes two contiguous maps): (4m * n, steps) each.
     xy = [
         (base[:, :, k, None] + offsets[:, None, :] * normal[:, k, None, None])
@@ -88,10 +91,9 @@ def _edge_points(
     pos = (np.repeat(reach, SAMPLES_PER_EDGE) - area).reshape(-1, SAMPLES_PER_EDGE)
     strength = np.abs(contrast).reshape(-1, SAMPLES_PER_EDGE)
     # Keep only clean steps: enough contrast, and the edge well inside the profile.
-    every = np.ones_like(strength, dtype=bool)
-    keep = (strength > 0.5 * _median(strength, every)[:, None]) & (
-        np.abs(pos) < 0.8 * reach[:, None]
-    )
+    ordered = np.sort(strength, axis=1)  # the median of every row's profiles, as _median's
+    middle = 0.5 * (ordered[:, (SAMPLES_PER_EDGE - 1) // 2] + ordered[:, SAMPLES_PER_EDGE // 2])
+    keep = (strength > 0.5 * middle[:, None]) & (np.abs(pos) < 0.8 * reach[:, None])
     return base + pos[..., None] * normal[:, None, :], keep
 
 
@@ -123,14 +125,17 @@ def _fit_lines(points: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.nda
     (m,), its lines being meaningless where not."""
     px, py = np.ascontiguousarray(points[..., 0]), np.ascontiguousarray(points[..., 1])
     valid, ok = keep, _enough(keep)
+    n, c = _line_normals(px, py, keep)
     for _ in range(2):
-        n, c = _line_normals(px, py, keep)
         dev = px * n[:, 0, None] + py * n[:, 1, None] - c[:, None]
         spread = np.abs(dev - _median(dev, keep)[:, None])
         mad = _median(spread, keep)
-        keep = valid & (np.abs(dev) <= np.maximum(3.0 * 1.4826 * mad, OUTLIER_FLOOR)[:, None])
-        ok &= _enough(keep)
-    n, c = _line_normals(px, py, keep)
+        kept = valid & (np.abs(dev) <= np.maximum(3.0 * 1.4826 * mad, OUTLIER_FLOOR)[:, None])
+        ok &= _enough(kept)
+        if np.array_equal(kept, keep):  # nothing dropped: the refit would be this fit
+            break
+        keep = kept
+        n, c = _line_normals(px, py, keep)
     return n, c, ok
 
 
@@ -139,17 +144,17 @@ def _corners_from_edges(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The corners (m, 4, 2) of m markers from their edges, and which markers gave them (m,)."""
     m = len(c)
-    points_px, keep = _edge_points(gray, c, np.roll(c, -1, axis=1), reach_px)
+    points_px, keep = _edge_points(gray, c, c[:, _NEXT], reach_px)
     ok = _enough(keep)
     points = np.zeros_like(points_px)
     points[keep] = _normalised(points_px[keep], K, dist)
     n, cs, fitted = _fit_lines(points, keep)
     ok &= fitted
     n, cs = n.reshape(m, 4, 2), cs.reshape(m, 4)
-    A = np.stack([np.roll(n, 1, axis=1), n], axis=2)  # corner i: edges i - 1 and i, (m, 4, 2, 2)
+    A = np.stack([n[:, _PREVIOUS], n], axis=2)  # corner i: edges i - 1 and i, (m, 4, 2, 2)
     ok &= np.all(np.abs(np.linalg.det(A)) >= 1e-12, axis=1)
     A[~ok] = np.eye(2)  # solvable; those markers' corners are dropped
-    rhs = np.stack([np.roll(cs, 1, axis=1), cs], axis=2)
+    rhs = np.stack([cs[:, _PREVIOUS], cs], axis=2)
     corners = np.linalg.solve(A, rhs[..., None])[..., 0]
     return _distort(corners.reshape(-1, 2), K, dist).reshape(m, 4, 2), ok
 
@@ -157,7 +162,7 @@ def _corners_from_edges(
 def _reach_px(c: np.ndarray, module_count: int) -> np.ndarray:
     """How far each marker's profiles reach either side of its edges, px (m,): inside the black
     border and the white quiet zone, a module wide each."""
-    side_px = np.linalg.norm(c - np.roll(c, -1, axis=1), axis=2).mean(axis=1)
+    side_px = np.linalg.norm(c - c[:, _NEXT], axis=2).mean(axis=1)
     return np.clip(0.8 * side_px / module_count, 1.0, MAX_REACH_PX)
 
 

@@ -342,41 +342,6 @@ LM_STEP_TOL = 1e-7
 LM_MERGE_TOL = 1e-3
 
 
-def _levenberg_marquardt(
-    x: np.ndarray, residual_and_jacobian, iterations: int, found: Sequence[tuple] = ()
-):
-    """(cost, x, J) at the minimum reached from x. found: minima (cost, x, J) reached from
-    other starts; a start that comes within LM_MERGE_TOL of one is in its basin, where the
-    steps converge quadratically onto it, and that minimum is returned as it is."""
-    lam = 1e-3
-    r, J = residual_and_jacobian(x)
-    cost = float(r @ r)
-    n = len(x)
-    for _ in range(iterations):
-        A = J.T @ J
-        A.flat[:: n + 1] *= 1.0 + lam  # H + lam diag(H), the diagonal a view
-        A.flat[:: n + 1] += lam * 1e-12
-        g = -(J.T @ r).reshape(-1, 1)
-        ok, step = cv2.solve(A, g, flags=cv2.DECOMP_CHOLESKY)  # A is positive definite
-        if not ok:
-            ok, step = cv2.solve(A, g, flags=cv2.DECOMP_SVD)
-        step = step.reshape(-1)
-        if float(np.abs(step).max()) < LM_STEP_TOL:
-            break  # at the minimum: the step would change nothing that matters
-        x_new = x + step
-        r_new, J_new = residual_and_jacobian(x_new)
-        cost_new = float(r_new @ r_new)
-        if cost_new < cost:
-            x, r, J, cost = x_new, r_new, J_new, cost_new
-            lam = max(lam / 10, 1e-9)
-            for minimum in found:
-                if float(np.abs(x - minimum[1]).max()) < LM_MERGE_TOL:
-                    return minimum
-        else:
-            lam *= 10
-    return cost, x, J
-
-
 def solve_pair_joint(
     jacket: MarkerPose,
     topside: MarkerPose,
@@ -454,42 +419,32 @@ def _joint_fit(
     """solve_pair_joint's fit with the topside target turned turn_deg in its plane; with
     free_turn that turn is a tenth unknown (x[9], rad from turn_deg), started at turn_deg."""
     turn = yaw_matrix(turn_deg)  # about the marker's own normal (z)
-    obj_w = jacket.obj_m
     img = np.concatenate([jacket.corners_px, topside.corners_px]).reshape(-1)
-    n_res, first_s = len(img), 2 * len(obj_w)  # residuals; the first of the topside's
-    eps_rad = 1e-6
-
-    n_w = len(obj_w)
-    points = np.concatenate([obj_w, topside.obj_m @ turn.T])  # the topside's moved by d below
-    fixed_s = points[n_w:].copy()
-    n_x = 10 if free_turn else 9
-
-    def residual_and_jacobian(x: np.ndarray):
-        rvec, tvec, d = x[:3], x[3:6], x[6:9]
-        if free_turn:
-            deg = turn_deg + math.degrees(x[9])
-            points[n_w:] = topside.obj_m @ yaw_matrix(deg).T + d
-        else:
-            points[n_w:] = fixed_s + d
-        proj, J6 = _project(points, rvec, tvec, K, dist)
-        R = cv2.Rodrigues(rvec)[0]
-        J = np.zeros((n_res, n_x))
-        J[:, :6] = J6
-        J[first_s:, 6:9] = J6[first_s:, 3:6] @ R
-        if free_turn:
-            step = math.degrees(eps_rad)
-            dT = (yaw_matrix(deg + step) - yaw_matrix(deg - step)) / (2 * eps_rad)
-            moved = (topside.obj_m @ dT.T) @ R.T  # d(point)/d(turn), per topside corner
-            J_pts = J6[first_s:, 3:6].reshape(-1, 2, 3)
-            J[first_s:, 9] = np.einsum("nij,nj->ni", J_pts, moved).reshape(-1)
-        return proj - img, J
-
-    starts = _joint_starts(jacket, topside, turn)
+    n_res = len(img)
+    starts = np.array(_joint_starts(jacket, topside, turn))
     if free_turn:
-        starts = [np.append(x, 0.0) for x in starts]
+        starts = np.column_stack([starts, np.zeros(len(starts))])
+    from worker import jointfit  # numba: imported by the first fit, not by every command
+
+    intrinsics, coefficients, tilt = jointfit.camera_terms(K, dist)
+    costs, xs, Js, merged = jointfit.minima(
+        starts,
+        np.ascontiguousarray(jacket.obj_m, dtype=np.float64),
+        np.ascontiguousarray(topside.obj_m, dtype=np.float64),
+        math.radians(turn_deg),
+        free_turn,
+        np.ascontiguousarray(img, dtype=np.float64),
+        intrinsics,
+        coefficients,
+        tilt,
+        iterations,
+        LM_STEP_TOL,
+        LM_MERGE_TOL,
+    )
     found: list[tuple] = []
-    for x in starts:
-        found.append(_levenberg_marquardt(x, residual_and_jacobian, iterations, found))
+    for k, into in enumerate(merged):
+        # A start that came to another's minimum counts as that minimum, once more.
+        found.append(found[into] if into >= 0 else (float(costs[k]), xs[k], Js[k]))
     solutions = sorted(found, key=lambda s: s[0])
     best_cost = solutions[0][0]
     normals = [cv2.Rodrigues(x[:3])[0][:, 2] for _, x, _ in solutions]

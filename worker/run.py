@@ -337,6 +337,9 @@ class Worker:
 
     def run(self) -> int:
         c = self.config
+        from worker import jointfit  # numba: only a worker needs it
+
+        jointfit.warm_up()  # before ready: a compile would stall the first pair's frames
         try:
             spec = parse_source(c.source_uri)
             source = live_source(

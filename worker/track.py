@@ -340,11 +340,14 @@ class TrackingDetector:
         quad = ((x0, y0), (x1 - 1, y0), (x1 - 1, y1 - 1), (x0, y1 - 1))
         c = corners_px.tolist()
         perimeter = sum(math.dist(c[i], c[i - 1]) for i in range(4))
-        order = (c, c[::-1])  # either way round
-        mean_sq = min(
-            sum(math.dist(p[(i + k) % 4], quad[i]) ** 2 for i in range(4)) / 4
-            for p in order
-            for k in range(4)
+        # sq[j][i]: corner j to the crop's corner i, squared; the quad matched either way round
+        sq = [[(p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 for q in quad] for p in c]
+        mean_sq = (
+            min(
+                min(sum(sq[(i + k) % 4][i] for i in range(4)) for k in range(4)),
+                min(sum(sq[3 - (i + k) % 4][i] for i in range(4)) for k in range(4)),
+            )
+            / 4
         )
         limit = EDGE_GROUP_SLACK * self._params.minMarkerDistanceRate * perimeter
         return mean_sq < limit * limit
@@ -354,10 +357,8 @@ class TrackingDetector:
     ) -> np.ndarray:
         """cornerSubPix at full resolution with the window the detector gives a marker of this
         size (relativeCornerRefinmentWinSize modules, at most cornerRefinementWinSize)."""
-        module_px = float(
-            np.linalg.norm(corners_px - np.roll(corners_px, 1, axis=0), axis=1).mean()
-        )
-        module_px /= self._module_count
+        c = corners_px.tolist()
+        module_px = sum(math.dist(c[i], c[i - 1]) for i in range(4)) / 4 / self._module_count
         win = max(1, round(params.relativeCornerRefinmentWinSize * module_px))
         win = min(win, params.cornerRefinementWinSize)
         criteria = (
