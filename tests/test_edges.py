@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from worker.detect import detect, make_detector, read_image, to_gray
-from worker.edges import _median, refine_corners
+from worker.edgefit import median_rows
+from worker.edges import refine_corners
 from worker.sim.bundle import build_renderer
 from worker.sim.scenarios import SCENARIOS, scaled_hd
 
@@ -112,4 +113,4 @@ def test_the_four_edges_are_fitted_with_numpys_medians_row_by_row():
     keep[1, 7] = True  # one
     keep[2, :] = np.arange(24) < 13  # odd
     want = [np.median(v[k]) for v, k in zip(values, keep, strict=True)]
-    assert np.array_equal(_median(values, keep), want)
+    assert np.array_equal(median_rows(values, keep), want, equal_nan=True)

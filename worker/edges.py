@@ -29,7 +29,6 @@ OUTLIER_FLOOR = 5e-5
 _ALONG = np.linspace(END_MARGIN, 1 - END_MARGIN, SAMPLES_PER_EDGE)  # where the profiles sit
 _ACROSS = np.linspace(-1.0, 1.0, SAMPLES_ACROSS)  # a profile's samples, in reaches
 _NEXT = [1, 2, 3, 0]  # corner i + 1 (np.roll(c, -1, axis=1), cheaper)
-_PREVIOUS = [3, 0, 1, 2]  # corner i - 1
 
 
 def _normalised(points_px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -43,119 +42,19 @@ def _distort(normalised: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndar
     return img.reshape(-1, 2)
 
 
-def _median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """The median of each row's values where mask holds (np.median's, row by row), (rows,)."""
-    ordered = np.sort(np.where(mask, values, np.inf), axis=1)
-    n = mask.sum(axis=1)
-    rows = np.arange(len(values))
-    lo, hi = ordered[rows, np.maximum(n - 1, 0) // 2], ordered[rows, n // 2]
-    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
-
-
-def _edge_points(
-    gray: np.ndarray, a: np.ndarray, b: np.ndarray, reach_px: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-pixel points of the step edges from corners a to b of m markers (image px, (m, 4, 2)
-    each), all their edges in one go, each marker's profiles reaching reach_px (m,) either side:
-    points (4m, SAMPLES_PER_EDGE, 2) and which of them are kept (4m, n)."""
-    a, b = a.reshape(-1, 2), b.reshape(-1, 2)
-    along = b - a
-    u = along / np.linalg.norm(along, axis=1, keepdims=True)
-    normal = np.stack([-u[:, 1], u[:, 0]], axis=1)  # (4m, 2)
-    steps = SAMPLES_ACROSS
-    reach = np.repeat(reach_px, 4)  # per edge
-    offsets = reach[:, None] * _ACROSS[None, :]  # (4m, steps)
-    base = a[:, None, :] + _ALONG[None, :, None] * along[:, None, :]  # (4m, n, 2)
-    # The sample grid, x and y apart (remap takes two contiguous maps): (4m * n, steps) each.
-    xy = [
-        (base[:, :, k, None] + offsets[:, None, :] * normal[:, k, None, None])
-        .reshape(-1, steps)
-        .astype(np.float32)
-        for k in (0, 1)
-    ]
-    profile = cv2.remap(gray, xy[0], xy[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    profile = profile.astype(np.float64)
-    # The step's position from its area: with the two plateau levels at the ends of the profile,
-    # the normalised profile integrates to the distance from one end to the edge. Unlike the
-    # steepest point, this is free of pixel locking and of any symmetric blur.
-    ends = max(2, steps // 6)
-    lo_side = profile[:, :ends].mean(axis=1)
-    hi_side = profile[:, -ends:].mean(axis=1)
-    contrast = hi_side - lo_side
-    q = profile  # normalised in place: 0 on the low plateau, 1 on the high
-    q -= lo_side[:, None]
-    q /= np.where(np.abs(contrast) < 1e-9, 1.0, contrast)[:, None]
-    np.clip(q, -0.2, 1.2, out=q)
-    step_px = np.repeat(2 * reach / (steps - 1), SAMPLES_PER_EDGE)  # per profile
-    area = (q.sum(axis=1) - 0.5 * (q[:, 0] + q[:, -1])) * step_px  # the trapezoid rule
-    pos = (np.repeat(reach, SAMPLES_PER_EDGE) - area).reshape(-1, SAMPLES_PER_EDGE)
-    strength = np.abs(contrast).reshape(-1, SAMPLES_PER_EDGE)
-    # Keep only clean steps: enough contrast, and the edge well inside the profile.
-    ordered = np.sort(strength, axis=1)  # the median of every row's profiles, as _median's
-    middle = 0.5 * (ordered[:, (SAMPLES_PER_EDGE - 1) // 2] + ordered[:, SAMPLES_PER_EDGE // 2])
-    keep = (strength > 0.5 * middle[:, None]) & (np.abs(pos) < 0.8 * reach[:, None])
-    return base + pos[..., None] * normal[:, None, :], keep
-
-
-def _line_normals(
-    px: np.ndarray, py: np.ndarray, keep: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Total least squares lines n.x = c through each row's kept points (x and y apart,
-    (rows, n) each): the normal of the least spread (the smallest principal axis, as an SVD of
-    the centred points gives it up to its sign), (rows, 2), and c (rows,)."""
-    w = keep.astype(np.float64)
-    count = np.maximum(w.sum(axis=1), 1.0)
-    cx, cy = (px * w).sum(axis=1) / count, (py * w).sum(axis=1) / count
-    dx, dy = (px - cx[:, None]) * w, (py - cy[:, None]) * w
-    sxx, syy, sxy = (dx * dx).sum(axis=1), (dy * dy).sum(axis=1), (dx * dy).sum(axis=1)
-    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # the direction of the most spread
-    nx, ny = -np.sin(theta), np.cos(theta)
-    return np.stack([nx, ny], axis=1), nx * cx + ny * cy
-
-
-def _enough(keep: np.ndarray) -> np.ndarray:
-    """Per marker (keep: (4m, n)): whether each of its four edges kept enough points, (m,)."""
-    return (keep.sum(axis=1) >= SAMPLES_PER_EDGE // 2).reshape(-1, 4).all(axis=1)
-
-
-def _fit_lines(points: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Total least squares lines n.x = c through each row of (4m, n, 2) points where keep
-    holds, refitted without the points that lie off them (something dark in the quiet zone
-    along part of an edge); and per marker whether every one of its lines kept enough points
-    (m,), its lines being meaningless where not."""
-    px, py = np.ascontiguousarray(points[..., 0]), np.ascontiguousarray(points[..., 1])
-    valid, ok = keep, _enough(keep)
-    n, c = _line_normals(px, py, keep)
-    for _ in range(2):
-        dev = px * n[:, 0, None] + py * n[:, 1, None] - c[:, None]
-        spread = np.abs(dev - _median(dev, keep)[:, None])
-        mad = _median(spread, keep)
-        kept = valid & (np.abs(dev) <= np.maximum(3.0 * 1.4826 * mad, OUTLIER_FLOOR)[:, None])
-        ok &= _enough(kept)
-        if np.array_equal(kept, keep):  # nothing dropped: the refit would be this fit
-            break
-        keep = kept
-        n, c = _line_normals(px, py, keep)
-    return n, c, ok
-
-
 def _corners_from_edges(
     gray: np.ndarray, c: np.ndarray, K: np.ndarray, dist: np.ndarray, reach_px: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """The corners (m, 4, 2) of m markers from their edges, and which markers gave them (m,)."""
+    from worker import edgefit  # numba: imported by the first refinement, not by every command
+
     m = len(c)
-    points_px, keep = _edge_points(gray, c, c[:, _NEXT], reach_px)
-    ok = _enough(keep)
-    points = np.zeros_like(points_px)
+    map_x, map_y, base, normal = edgefit.profile_grid(c, reach_px, _ALONG, _ACROSS)
+    profile = cv2.remap(gray, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    points_px, keep = edgefit.edge_points(profile, base, normal, reach_px)
+    points = np.zeros_like(points_px)  # lines are straight in undistorted coordinates
     points[keep] = _normalised(points_px[keep], K, dist)
-    n, cs, fitted = _fit_lines(points, keep)
-    ok &= fitted
-    n, cs = n.reshape(m, 4, 2), cs.reshape(m, 4)
-    A = np.stack([n[:, _PREVIOUS], n], axis=2)  # corner i: edges i - 1 and i, (m, 4, 2, 2)
-    ok &= np.all(np.abs(np.linalg.det(A)) >= 1e-12, axis=1)
-    A[~ok] = np.eye(2)  # solvable; those markers' corners are dropped
-    rhs = np.stack([cs[:, _PREVIOUS], cs], axis=2)
-    corners = np.linalg.solve(A, rhs[..., None])[..., 0]
+    corners, ok = edgefit.fit_corners(points, keep, SAMPLES_PER_EDGE // 2, OUTLIER_FLOOR)
     return _distort(corners.reshape(-1, 2), K, dist).reshape(m, 4, 2), ok
 
 

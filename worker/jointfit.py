@@ -19,46 +19,15 @@ taking that minimum (orientations compared as rotations).
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 
 import numpy as np
 
-
-def _cache_dir() -> str:
-    """Where the compiled functions are kept: NUMBA_CACHE_DIR (the systemd units give their state
-    directory: the installed tree is read-only there), else beside this file, else the user's
-    cache or the temporary directory, whichever can be written."""
-    given = os.environ.get("NUMBA_CACHE_DIR")
-    if given:
-        return given
-    home = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    for place in (
-        os.path.join(os.path.dirname(os.path.abspath(__file__)), "__pycache__"),
-        os.path.join(home, "topside", "numba"),
-        os.path.join(tempfile.gettempdir(), f"topside-numba-{os.getuid()}"),
-    ):
-        try:
-            os.makedirs(place, exist_ok=True)
-        except OSError:
-            continue
-        if os.access(place, os.W_OK):
-            return place
-    return ""
-
-
-os.environ["NUMBA_CACHE_DIR"] = _cache_dir()
-
-import numba  # noqa: E402  (reads NUMBA_CACHE_DIR when imported)
-
-# Nowhere to keep them: compiled again in every process (a few seconds), not cached.
-_JIT = {"cache": bool(os.environ["NUMBA_CACHE_DIR"]), "nogil": True}
-
+from worker.jit import jit
 
 # Small products by hand: numba's matrix product needs SciPy's BLAS.
 
 
-@numba.njit(**_JIT)
+@jit
 def _mul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     n, m, p = A.shape[0], A.shape[1], B.shape[1]
     out = np.zeros((n, p))
@@ -70,7 +39,7 @@ def _mul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(**_JIT)
+@jit
 def _normal_equations(J: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """J^T J and -J^T r."""
     n_res, n_x = J.shape
@@ -88,7 +57,7 @@ def _normal_equations(J: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndar
     return H, g
 
 
-@numba.njit(**_JIT)
+@jit
 def _rotation(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """R of a rotation vector, and the right Jacobian J_r (R(r + e) = R(r) exp([J_r e]x))."""
     theta2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
@@ -111,7 +80,7 @@ def _rotation(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, Jr
 
 
-@numba.njit(**_JIT)
+@jit
 def _residuals(
     x: np.ndarray,
     obj_w: np.ndarray,
@@ -214,7 +183,7 @@ def _residuals(
     return cost
 
 
-@numba.njit(**_JIT)
+@jit
 def _solve_spd(A: np.ndarray, b: np.ndarray) -> tuple[bool, np.ndarray]:
     """A x = b by Cholesky; (False, _) when A is not positive definite."""
     n = A.shape[0]
@@ -246,7 +215,7 @@ def _solve_spd(A: np.ndarray, b: np.ndarray) -> tuple[bool, np.ndarray]:
     return True, out
 
 
-@numba.njit(**_JIT)
+@jit
 def _solve_lstsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """A x = b by Gaussian elimination with partial pivoting, singular pivots skipped (x 0)."""
     n = A.shape[0]
@@ -279,7 +248,7 @@ def _solve_lstsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(**_JIT)
+@jit
 def _near(x: np.ndarray, y: np.ndarray, tol: float) -> bool:
     """Positions (and a turn) within tol, and the orientations within tol rad as rotations."""
     for k in range(3, x.shape[0]):
@@ -298,7 +267,7 @@ def _near(x: np.ndarray, y: np.ndarray, tol: float) -> bool:
     return 2.0 * math.asin(half) < tol
 
 
-@numba.njit(**_JIT)
+@jit
 def minima(
     starts: np.ndarray,
     obj_w: np.ndarray,
