@@ -146,9 +146,9 @@ def run_demo(
         from db.site import parse_site
 
         site = parse_site(site_path)
-        from worker import jointfit
+        from worker.measure import warm_up
 
-        jointfit.warm_up()  # compiled once here (the first run), not by every worker at once
+        warm_up()  # compiled once here (the first run), not by every worker at once
         for cam in site.cameras:
             procs.start(cam.id, ["worker", "--camera", cam.id, *env_site], scratch)
         client = HubClient(publish).start()

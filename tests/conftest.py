@@ -9,11 +9,12 @@ REAL_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "re
 
 @pytest.fixture(scope="session", autouse=True)
 def compiled_fit() -> None:
-    """The joint fit compiled (or loaded from its cache) before any test starts a worker: on a
-    fresh clone a compile takes seconds, and workers started at once would each compile it."""
-    from worker import jointfit
+    """The measurer's compiled parts compiled (or loaded from their cache) before any test
+    starts a worker: on a fresh clone a compile takes seconds, and workers started at once would
+    each compile them."""
+    from worker.measure import warm_up
 
-    jointfit.warm_up()
+    warm_up()
 
 
 @pytest.fixture(scope="session")

@@ -299,3 +299,17 @@ class CameraMeasurer:
             side_px=pose.side_px,
             reproj_px=pose.pose.reproj_px,
         )
+
+
+def warm_up() -> None:
+    """The measurer's compiled parts (worker.jointfit, worker.edgefit) compiled now, or loaded
+    from their cache: a worker calls this before it reports ready, so that its first markers do
+    not stall its frames (or, not yet cached, its watchdog) for the seconds a compile takes."""
+    from worker import jointfit
+
+    jointfit.warm_up()
+    gray = np.full((120, 120), 230, dtype=np.uint8)
+    gray[30:90, 30:90] = 20  # a black square on white
+    corners = np.array([[29.5, 29.5], [89.5, 29.5], [89.5, 89.5], [29.5, 89.5]])
+    K = np.array([[500.0, 0.0, 59.5], [0.0, 500.0, 59.5], [0.0, 0.0, 1.0]])
+    refine_detections(gray, [Detection(0, corners)], K, np.zeros(5))

@@ -30,7 +30,7 @@ from worker import software_version
 from worker.calibration import Calibration, CalibrationError, camera_calibration
 from worker.detect import to_gray
 from worker.health import STALL_S, Health, image_stats, marker_side_px, one_line, source_state
-from worker.measure import CORNERS, METHODS, CameraMeasurer
+from worker.measure import CORNERS, METHODS, CameraMeasurer, warm_up
 from worker.notify import Notifier, watchdog_interval_s
 from worker.protocol import encode, pair_body
 from worker.security import KeysError, secure_worker
@@ -337,9 +337,7 @@ class Worker:
 
     def run(self) -> int:
         c = self.config
-        from worker import jointfit  # numba: only a worker needs it
-
-        jointfit.warm_up()  # before ready: a compile would stall the first pair's frames
+        warm_up()  # before ready: a compile would stall the first markers' frames
         try:
             spec = parse_source(c.source_uri)
             source = live_source(
