@@ -679,6 +679,7 @@ def main() -> None:
     args = parser.parse_args()
     env = environment()
     cv2.setNumThreads(1)
+    worker.measure.warm_up()  # compiled (or loaded) before anything is timed, as a worker does
     lines_out: list[str] = []
 
     def emit(text: str) -> None:

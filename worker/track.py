@@ -340,15 +340,19 @@ class TrackingDetector:
         quad = ((x0, y0), (x1 - 1, y0), (x1 - 1, y1 - 1), (x0, y1 - 1))
         c = corners_px.tolist()
         perimeter = sum(math.dist(c[i], c[i - 1]) for i in range(4))
-        # sq[j][i]: corner j to the crop's corner i, squared; the quad matched either way round
-        sq = [[(p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 for q in quad] for p in c]
-        mean_sq = (
-            min(
-                min(sum(sq[(i + k) % 4][i] for i in range(4)) for k in range(4)),
-                min(sum(sq[3 - (i + k) % 4][i] for i in range(4)) for k in range(4)),
-            )
-            / 4
-        )
+        # sq[4 j + i]: corner j to the crop's corner i, squared (loops: this runs on every crop)
+        sq = []
+        for px, py in c:
+            for qx, qy in quad:
+                sq.append((px - qx) * (px - qx) + (py - qy) * (py - qy))
+        best = math.inf
+        for k in range(4):  # the quad matched either way round, from each corner
+            forward = sq[4 * k] + sq[4 * ((k + 1) % 4) + 1] + sq[4 * ((k + 2) % 4) + 2]
+            forward += sq[4 * ((k + 3) % 4) + 3]
+            back = sq[4 * (3 - k)] + sq[4 * ((6 - k) % 4) + 1] + sq[4 * ((5 - k) % 4) + 2]
+            back += sq[4 * ((4 - k) % 4) + 3]
+            best = min(best, forward, back)
+        mean_sq = best / 4
         limit = EDGE_GROUP_SLACK * self._params.minMarkerDistanceRate * perimeter
         return mean_sq < limit * limit
 
@@ -395,8 +399,8 @@ class TrackingDetector:
 
     def _box(self, corners: np.ndarray, margin_px: float) -> Box:
         w, h = self._size or (0, 0)
-        lo = np.floor(corners.min(axis=0) - margin_px).astype(int)
-        hi = np.ceil(corners.max(axis=0) + margin_px).astype(int) + 1
+        lo = np.floor(corners.min(axis=0) - margin_px).astype(int).tolist()  # plain ints: numpy's
+        hi = (np.ceil(corners.max(axis=0) + margin_px).astype(int) + 1).tolist()  # cost per use
         return (max(0, lo[0]), max(0, lo[1]), min(w, hi[0]), min(h, hi[1]))
 
     def _margin_px(self, corners: np.ndarray, sides: float, motion_px: float = 0.0) -> float:
