@@ -53,6 +53,9 @@ NOT_PARALLEL_FACTOR = 2.0
 NOT_PARALLEL_MARGIN_PX = 0.05
 
 
+_NEXT = [1, 2, 3, 0]  # each corner's next one round its marker
+
+
 def corner_sigma_px(rms_px: float, n_residuals: int, n_params: int) -> float:
     """Unbiased corner noise from an RMS reprojection error, floored at CORNER_SIGMA_FLOOR_PX."""
     dof = max(n_residuals - n_params, 1)
@@ -108,7 +111,7 @@ class MarkerPose:
     def side_px(self) -> float:
         """Mean side of the markers seen, px."""
         c = self.corners_px.reshape(-1, 4, 2)
-        return float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=1), axis=2)))
+        return float(np.linalg.norm(c - c[:, _NEXT], axis=2).mean())
 
 
 def ippe_candidates(
@@ -309,7 +312,7 @@ def _in_plane_deg(R_CW: np.ndarray, R_CS: np.ndarray) -> float:
 
 def _rotation_deg(A: np.ndarray, B: np.ndarray) -> float:
     """The angle of the rotation between two orientations, degrees."""
-    c = (float(np.trace(A.T @ B)) - 1.0) / 2.0
+    c = (float((A * B).sum()) - 1.0) / 2.0  # trace(A^T B)
     return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
