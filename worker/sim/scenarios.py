@@ -289,11 +289,32 @@ class SceneMotion:
         )
         return rotated + t[:, None, :] - p[None, :, :]
 
+    @cached_property
+    def _transforms(self) -> dict:
+        """part_transform's recent answers: a frame's markers, panels and smear ends all ask at
+        the same few times (it was a sixth of a sim camera's rendering)."""
+        return {}
+
     def part_transform(
         self, t_s: float, mount: Mount, which: Literal["jacket", "topside"]
     ) -> tuple[np.ndarray, np.ndarray]:
         """(R 3x3, shift (3,)): a part's point p (world, at set-down) is at R p + shift in the
-        still frame of a camera on `mount` (the vessel's for a stern camera, world for a drone)."""
+        still frame of a camera on `mount` (the vessel's for a stern camera, world for a drone).
+        Both read-only: they are kept for the next caller at the same time."""
+        key = (float(t_s), mount, which)
+        known = self._transforms.get(key)
+        if known is None:
+            known = self._part_transform(t_s, mount, which)
+            for a in known:
+                a.flags.writeable = False
+            if len(self._transforms) >= 64:
+                self._transforms.clear()
+            self._transforms[key] = known
+        return known
+
+    def _part_transform(
+        self, t_s: float, mount: Mount, which: Literal["jacket", "topside"]
+    ) -> tuple[np.ndarray, np.ndarray]:
         t = np.array([t_s])
         carrier = self.vessel_m(t)[0] if mount == "vessel" else np.zeros(3)
         if which == "jacket":
