@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from worker.detect import detect, make_detector, read_image, to_gray
+from worker.detect import Detection, detect, make_detector, read_image, to_gray
 from worker.edgefit import median_rows
-from worker.edges import refine_corners
+from worker.edges import refine_corners, refine_detections
 from worker.sim.bundle import build_renderer
 from worker.sim.scenarios import SCENARIOS, scaled_hd
 
@@ -114,3 +114,19 @@ def test_the_four_edges_are_fitted_with_numpys_medians_row_by_row():
     keep[2, :] = np.arange(24) < 13  # odd
     want = [np.median(v[k]) for v, k in zip(values, keep, strict=True)]
     assert np.array_equal(median_rows(values, keep), want, equal_nan=True)
+
+
+def test_a_collapsed_marker_is_left_as_it_is():
+    """Corners that make no quad (all four on one point, two of them on one) give no edges: the
+    detection comes back unrefined and unchanged, and nothing raises (the compiled arithmetic
+    divides by zero as numpy does)."""
+    gray = np.full((200, 200), 200, np.uint8)
+    gray[50:150, 50:150] = 20
+    K = np.array([[500.0, 0.0, 99.5], [0.0, 500.0, 99.5], [0.0, 0.0, 1.0]])
+    for corners in (
+        np.full((4, 2), 100.0),
+        np.array([[50.0, 50.0], [50.0, 50.0], [150.0, 150.0], [50.0, 150.0]]),
+    ):
+        (got,) = refine_detections(gray, [Detection(1, corners)], K, np.zeros(5))
+        assert not got.refined
+        assert np.array_equal(got.corners_px, corners)

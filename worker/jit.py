@@ -3,6 +3,7 @@ functions are cached, and how they are compiled."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 
@@ -29,9 +30,20 @@ def _cache_dir() -> str:
     return ""
 
 
-os.environ["NUMBA_CACHE_DIR"] = _cache_dir()
+def _keyed(folder: str) -> str:
+    """A folder of its own for this file's options: numba keys its cache by each compiled
+    function's own source file, so compiled code would outlive a change made here."""
+    if not folder:
+        return folder
+    with open(__file__, "rb") as fh:
+        digest = hashlib.sha256(fh.read()).hexdigest()[:12]
+    return os.path.join(folder, f"topside-{digest}")
+
+
+os.environ["NUMBA_CACHE_DIR"] = _keyed(_cache_dir())
 
 import numba  # noqa: E402  (reads NUMBA_CACHE_DIR when imported)
 
 # Nowhere to keep them: compiled again in every process (a few seconds), not cached.
-jit = numba.njit(cache=bool(os.environ["NUMBA_CACHE_DIR"]), nogil=True)
+# error_model "numpy": a division by zero gives inf or nan, as in numpy, never an exception.
+jit = numba.njit(cache=bool(os.environ["NUMBA_CACHE_DIR"]), nogil=True, error_model="numpy")

@@ -340,8 +340,9 @@ def _joint_starts(jacket: MarkerPose, topside: MarkerPose, turn: np.ndarray) -> 
 # lower the cost: without this bound they ran the iterations out (measured: 11 evaluations per
 # start, 5 of them rejected steps of 1e-10).
 LM_STEP_TOL = 1e-7
-# Starts of the joint fit that come this near a minimum already found (rad, m) are taken to end
-# there: the basins of the mirrored orientations lie tenths of a radian apart.
+# Starts of the joint fit that come this near a minimum already found (rad, m; orientations
+# compared as rotations) are taken to end there: the basins of the mirrored orientations lie
+# tenths of a radian apart.
 LM_MERGE_TOL = 1e-3
 
 
@@ -361,7 +362,7 @@ def solve_pair_joint(
     marker or board mounted rotated), taken from the two separate poses. Sharing the
     orientation is the point: the jacket target's roll, multiplied by the lever arm h, is pinned
     by corners metres apart. Started from every IPPE candidate of both targets (Levenberg-
-    Marquardt on cv2.projectPoints' Jacobian), which also tells the mirrored orientations apart
+    Marquardt, compiled: worker.jointfit), which also tells the mirrored orientations apart
     far better than one marker's four corners. Whatever markers of a board are seen, their
     corners all enter: a hidden marker costs residuals (a larger covariance), not the pair.
     `resolved` says whether the best orientation beat every mirrored rival clearly; when it did
