@@ -146,8 +146,15 @@ def run_demo(
         from db.site import parse_site
 
         site = parse_site(site_path)
-        from worker.measure import warm_up
+        from worker.measure import compiled_code_cached, warm_up
 
+        if not compiled_code_cached():
+            print(
+                "topside demo: compiling the measurer's inner loops, once on this machine "
+                "(about half a minute)",
+                file=sys.stderr,
+                flush=True,
+            )
         warm_up()  # compiled once here (the first run), not by every worker at once
         for cam in site.cameras:
             procs.start(cam.id, ["worker", "--camera", cam.id, *env_site], scratch)

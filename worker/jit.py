@@ -47,3 +47,11 @@ import numba  # noqa: E402  (reads NUMBA_CACHE_DIR when imported)
 # Nowhere to keep them: compiled again in every process (a few seconds), not cached.
 # error_model "numpy": a division by zero gives inf or nan, as in numpy, never an exception.
 jit = numba.njit(cache=bool(os.environ["NUMBA_CACHE_DIR"]), nogil=True, error_model="numpy")
+
+
+def cached() -> bool:
+    """Whether compiled code is in the cache folder (of this file's options) already."""
+    folder = os.environ["NUMBA_CACHE_DIR"]
+    if not folder or not os.path.isdir(folder):
+        return False
+    return any(name.endswith(".nbi") for _, _, files in os.walk(folder) for name in files)

@@ -301,6 +301,13 @@ class CameraMeasurer:
         )
 
 
+def compiled_code_cached() -> bool:
+    """Whether the measurer's compiled parts are in their cache already (warm_up is quick)."""
+    from worker import jit
+
+    return jit.cached()
+
+
 def warm_up() -> None:
     """The measurer's compiled parts (worker.jointfit, worker.edgefit) compiled now, or loaded
     from their cache: a worker calls this before it reports ready, so that its first markers do
