@@ -85,3 +85,27 @@ def test_a_free_turn_is_found():
     assert costs[0] < 1e-12 and list(merged) == [-1]
     assert math.degrees(xs[0][9]) == pytest.approx(2.0, abs=1e-6)
     assert np.abs(xs[0][:9] - truth).max() < 1e-7
+
+
+def test_a_process_started_from_this_one_uses_the_same_compiled_code():
+    """The workers the demo, the hub's tests or a shell start inherit NUMBA_CACHE_DIR as this
+    process set it: they must load what this process compiled, not key the folder a second time
+    and compile it all again (a fresh clone's first demo had each worker compiling for tens of
+    seconds, past the time it is given to stop)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from worker import jit
+
+    folder = os.environ["NUMBA_CACHE_DIR"]
+    assert folder and Path(folder).name.startswith("topside-")
+    child = subprocess.run(
+        [sys.executable, "-c", "import os, worker.jit; print(os.environ['NUMBA_CACHE_DIR'])"],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(jit.__file__).parents[1],
+    )
+    assert child.stdout.strip() == folder

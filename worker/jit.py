@@ -36,8 +36,10 @@ def _keyed(folder: str) -> str:
     if not folder:
         return folder
     with open(__file__, "rb") as fh:
-        digest = hashlib.sha256(fh.read()).hexdigest()[:12]
-    return os.path.join(folder, f"topside-{digest}")
+        key = f"topside-{hashlib.sha256(fh.read()).hexdigest()[:12]}"
+    if os.path.basename(os.path.normpath(folder)) == key:  # a child process: set here already
+        return folder
+    return os.path.join(folder, key)
 
 
 os.environ["NUMBA_CACHE_DIR"] = _keyed(_cache_dir())
