@@ -126,6 +126,16 @@ def run_demo(
 ) -> dict:
     """Runs the demo: the Textual console in the foreground until the operator quits it (or
     --seconds), or headless; returns the summary."""
+    from worker.measure import compiled_code_cached, warm_up
+
+    if not compiled_code_cached():
+        print(
+            "topside demo: compiling the measurer's inner loops, once on this machine "
+            "(about half a minute)",
+            file=sys.stderr,
+            flush=True,
+        )
+    warm_up()  # once here, before --seconds counts, and not by every worker at once
     scratch = Path(tempfile.mkdtemp(prefix="topside-demo-")) if keep is None else Path(keep)
     scratch.mkdir(parents=True, exist_ok=True)
     procs = Processes()
@@ -146,16 +156,6 @@ def run_demo(
         from db.site import parse_site
 
         site = parse_site(site_path)
-        from worker.measure import compiled_code_cached, warm_up
-
-        if not compiled_code_cached():
-            print(
-                "topside demo: compiling the measurer's inner loops, once on this machine "
-                "(about half a minute)",
-                file=sys.stderr,
-                flush=True,
-            )
-        warm_up()  # compiled once here (the first run), not by every worker at once
         for cam in site.cameras:
             procs.start(cam.id, ["worker", "--camera", cam.id, *env_site], scratch)
         client = HubClient(publish).start()
