@@ -44,21 +44,7 @@ def _pair(turn_deg: float = 0.0):
 
 
 def _fit(starts, obj, img, dist, turn_deg=0.0, free_turn=False):
-    intrinsics, coefficients, tilt = jointfit.camera_terms(K, dist)
-    return jointfit.minima(
-        np.asarray(starts, float),
-        obj,
-        obj,
-        math.radians(turn_deg),
-        free_turn,
-        img,
-        intrinsics,
-        coefficients,
-        tilt,
-        12,
-        1e-7,
-        1e-3,
-    )
+    return jointfit.fit(starts, obj, obj, img, K, dist, turn_deg, free_turn)
 
 
 def test_finds_the_pair_and_merges_a_start_from_the_other_side_of_half_a_turn():

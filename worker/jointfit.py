@@ -24,6 +24,17 @@ import numpy as np
 
 from worker.jit import jit
 
+# Levenberg-Marquardt has converged when a step moves no unknown by more than this (rad, m):
+# a tenth of a micrometre at the marker, a thousandth of the corner noise's effect. Near the
+# minimum the steps shrink quadratically (1e-4, 1e-6, 1e-8 ...), and the ones after it no longer
+# lower the cost: without this bound they ran the iterations out (measured: 11 evaluations per
+# start, 5 of them rejected steps of 1e-10).
+LM_STEP_TOL = 1e-7
+# Starts of the joint fit that come this near a minimum already found (rad, m; orientations
+# compared as rotations) are taken to end there: the basins of the mirrored orientations lie
+# tenths of a radian apart.
+LM_MERGE_TOL = 1e-3
+
 # Small products by hand: numba's matrix product needs SciPy's BLAS.
 
 
@@ -332,6 +343,37 @@ def minima(
     return costs, xs, Js, merged
 
 
+def fit(
+    starts: np.ndarray,
+    obj_w: np.ndarray,
+    obj_s: np.ndarray,
+    img_px: np.ndarray,
+    K: np.ndarray,
+    dist: np.ndarray,
+    turn_deg: float = 0.0,
+    free_turn: bool = False,
+    iterations: int = 12,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """minima for one pair, from OpenCV's camera matrix and distortion: the jacket target's
+    corners obj_w (n, 3), the topside target's obj_s (k, 3) turned turn_deg in its plane, their
+    image corners img_px ((n + k) * 2 values, jacket first), starts (s, 9; 10 with free_turn)."""
+    intrinsics, coefficients, tilt = camera_terms(K, dist)
+    return minima(
+        np.ascontiguousarray(starts, dtype=np.float64),
+        np.ascontiguousarray(obj_w, dtype=np.float64),
+        np.ascontiguousarray(obj_s, dtype=np.float64),
+        math.radians(turn_deg),
+        free_turn,
+        np.ascontiguousarray(img_px, dtype=np.float64).reshape(-1),
+        intrinsics,
+        coefficients,
+        tilt,
+        iterations,
+        LM_STEP_TOL,
+        LM_MERGE_TOL,
+    )
+
+
 def tilt_matrix(tau_x: float, tau_y: float) -> np.ndarray:
     """The tilted sensor's projection matrix, as OpenCV's computeTiltProjectionMatrix."""
     cx, sx, cy, sy = math.cos(tau_x), math.sin(tau_x), math.cos(tau_y), math.sin(tau_y)
@@ -387,21 +429,7 @@ def warm_up() -> None:
     side = np.array([[-0.3, 0.3, 0.0], [0.3, 0.3, 0.0], [0.3, -0.3, 0.0], [-0.3, -0.3, 0.0]])
     x = np.array([math.pi, 0.0, 0.0, 0.0, 0.0, 10.0, 2.0, 0.0, 0.5])
     K = np.array([[1000.0, 0.0, 640.0], [0.0, 1000.0, 360.0], [0.0, 0.0, 1.0]])
-    intrinsics, coefficients, tilt = camera_terms(K, np.zeros(5))
     img, _ = project(np.concatenate([side, side + x[6:]]), x[:3], x[3:6], K, np.zeros(5))
     for free_turn in (False, True):
         start = np.append(x, 0.0) if free_turn else x
-        minima(
-            start[None, :] + 1e-3,
-            side,
-            side,
-            0.0,
-            free_turn,
-            img,
-            intrinsics,
-            coefficients,
-            tilt,
-            12,
-            1e-7,
-            1e-3,
-        )
+        fit(start[None, :] + 1e-3, side, side, img, K, np.zeros(5), free_turn=free_turn)

@@ -334,16 +334,7 @@ def _joint_starts(jacket: MarkerPose, topside: MarkerPose, turn: np.ndarray) -> 
     return starts
 
 
-# Levenberg-Marquardt has converged when a step moves no unknown by more than this (rad, m):
-# a tenth of a micrometre at the marker, a thousandth of the corner noise's effect. Near the
-# minimum the steps shrink quadratically (1e-4, 1e-6, 1e-8 ...), and the ones after it no longer
-# lower the cost: without this bound they ran the iterations out (measured: 11 evaluations per
-# start, 5 of them rejected steps of 1e-10).
-LM_STEP_TOL = 1e-7
-# Starts of the joint fit that come this near a minimum already found (rad, m; orientations
-# compared as rotations) are taken to end there: the basins of the mirrored orientations lie
-# tenths of a radian apart.
-LM_MERGE_TOL = 1e-3
+# The fit's own tolerances are worker.jointfit's (LM_STEP_TOL, LM_MERGE_TOL).
 
 
 def solve_pair_joint(
@@ -430,20 +421,8 @@ def _joint_fit(
         starts = np.column_stack([starts, np.zeros(len(starts))])
     from worker import jointfit  # numba: imported by the first fit, not by every command
 
-    intrinsics, coefficients, tilt = jointfit.camera_terms(K, dist)
-    costs, xs, Js, merged = jointfit.minima(
-        starts,
-        np.ascontiguousarray(jacket.obj_m, dtype=np.float64),
-        np.ascontiguousarray(topside.obj_m, dtype=np.float64),
-        math.radians(turn_deg),
-        free_turn,
-        np.ascontiguousarray(img, dtype=np.float64),
-        intrinsics,
-        coefficients,
-        tilt,
-        iterations,
-        LM_STEP_TOL,
-        LM_MERGE_TOL,
+    costs, xs, Js, merged = jointfit.fit(
+        starts, jacket.obj_m, topside.obj_m, img, K, dist, turn_deg, free_turn, iterations
     )
     found: list[tuple] = []
     for k, into in enumerate(merged):

@@ -152,6 +152,11 @@ def _side_px(corners: np.ndarray) -> float:
     return max(math.dist(c[i], c[i - 1]) for i in range(4))
 
 
+def _perimeter_px(corners: np.ndarray) -> float:
+    c = corners.tolist()
+    return sum(math.dist(c[i], c[i - 1]) for i in range(4))
+
+
 def _same_marker(a: Detection, b: Detection) -> bool:
     """One physical marker seen twice (overlapping crops): same id, centres close."""
     if a.marker_id != b.marker_id:
@@ -339,7 +344,7 @@ class TrackingDetector:
         x0, y0, x1, y1 = box
         quad = ((x0, y0), (x1 - 1, y0), (x1 - 1, y1 - 1), (x0, y1 - 1))
         c = corners_px.tolist()
-        perimeter = sum(math.dist(c[i], c[i - 1]) for i in range(4))
+        perimeter = _perimeter_px(corners_px)
         # sq[4 j + i]: corner j to the crop's corner i, squared (loops: this runs on every crop)
         sq = []
         for px, py in c:
@@ -361,8 +366,7 @@ class TrackingDetector:
     ) -> np.ndarray:
         """cornerSubPix at full resolution with the window the detector gives a marker of this
         size (relativeCornerRefinmentWinSize modules, at most cornerRefinementWinSize)."""
-        c = corners_px.tolist()
-        module_px = sum(math.dist(c[i], c[i - 1]) for i in range(4)) / 4 / self._module_count
+        module_px = _perimeter_px(corners_px) / 4 / self._module_count
         win = max(1, round(params.relativeCornerRefinmentWinSize * module_px))
         win = min(win, params.cornerRefinementWinSize)
         criteria = (
