@@ -315,14 +315,27 @@ class RadioSession:
 
     CAMERA = "drone-a"
 
-    def __init__(self, link: RadioLink, folder: Path, scenario: str, fps: float, model="half"):
+    def __init__(
+        self,
+        link: RadioLink,
+        folder: Path,
+        scenario: str,
+        fps: float,
+        model="half",
+        datagrams: bool = True,
+    ):
         self.link, self.folder = link, folder
         self.store = folder / "store.sqlite"
         path = write_live_site(scenario, model, fps, folder)
         site = parse_site(path)
         port = free_port()
         cams = tuple(
-            dataclasses.replace(c, endpoint=f"tcp://{link.WORKER_ADDR}:{port}")
+            dataclasses.replace(
+                c,
+                endpoint=f"tcp://{link.WORKER_ADDR}:{port}",
+                datagrams=datagrams,
+                link_kbps=link.rate_bps / 1000.0 if datagrams else None,
+            )
             if c.id == self.CAMERA else c
             for c in site.cameras
         )  # fmt: skip

@@ -122,6 +122,10 @@ class Camera:
     # Where its worker publishes (ZeroMQ); None: tcp://127.0.0.1 at DEFAULT_PORT + its index.
     endpoint: str | None = None
     flight_min: float | None = None  # a drone's camera: its flight time on one battery
+    # Its measurements also as UDP datagrams to the hub: for a lossy radio link (worker/datagram.py)
+    datagrams: bool = False
+    # The rate of its link to the hub, where it is slow (a radio): snapshots are kept small
+    link_kbps: float | None = None
 
     def calibration_path(self, site: Site) -> Path | None:
         """Its calibration file, relative paths taken from the site file's folder."""

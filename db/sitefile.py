@@ -147,6 +147,8 @@ _CAMERA_FIELDS = {
     "pose": dict,
     "endpoint": str,
     "flight_min": float,
+    "datagrams": bool,
+    "link_kbps": float,
 }
 _POSE_FIELDS = {
     "x_m": float,
@@ -178,6 +180,8 @@ _OPTIONAL = {
     "board_gap_m",
     "endpoint",
     "flight_min",
+    "datagrams",
+    "link_kbps",
     "lever_x_m",
     "lever_y_m",
 }
@@ -233,7 +237,7 @@ class _Reader:
                     say(None, f"{label}.{key}", "missing")
                 continue
             value = raw[key]
-            ok = isinstance(value, kind) and not isinstance(value, bool)
+            ok = isinstance(value, kind) and (kind is bool or not isinstance(value, bool))
             if kind is float and isinstance(value, int) and not isinstance(value, bool):
                 value, ok = float(value), True
             if kind is float and ok and not math.isfinite(value):
@@ -487,6 +491,12 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
                 "camera", i, "flight_min", f"{label}.flight_min",
                 f"a drone's flight time of {flight:g} min: give 1 to 600",
             )  # fmt: skip
+        link_kbps = e.get("link_kbps")
+        if link_kbps is not None and not 1 <= link_kbps <= 10_000_000:
+            r.problem(
+                "camera", i, "link_kbps", f"{label}.link_kbps",
+                f"a link of {link_kbps:g} kbit/s: give 1 to 10000000",
+            )  # fmt: skip
         pose = None
         if "pose" in e:
             p = r.fields("pose", 0, e["pose"], _POSE_FIELDS, inline=("camera", i, "pose"))
@@ -507,6 +517,8 @@ def parse_site(path: str | Path, *, check_files: bool = True) -> Site:
                     pose=pose,
                     endpoint=e.get("endpoint"),
                     flight_min=flight,
+                    datagrams=e.get("datagrams", False),
+                    link_kbps=link_kbps,
                 )
             )
     if not cones:
@@ -595,5 +607,7 @@ def site_to_toml(site: Site) -> str:
         values = asdict(cam)
         if cam.pose is None:
             values.pop("pose")
+        if not cam.datagrams:
+            values.pop("datagrams")
         w.table("[[camera]]", values)
     return "\n".join(w.lines)

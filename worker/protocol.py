@@ -41,9 +41,12 @@ MAX_SNAP_BYTES = 1024 * 1024  # a snapshot's JPEG (the worker's: 960 px wide, ab
 MAX_SNAP_PX = 4096  # its width and height
 JPEG_SOI = b"\xff\xd8"  # every JPEG starts with the start-of-image marker
 
-# resend: a hub asks a worker for meas seqs again; replay: the worker's answer (worker/spool.py)
+# resend: a hub asks a worker for meas seqs again; replay: the worker's answer (worker/spool.py).
+# dgram: a hub asks a worker for its measurements as datagrams too; dkey: the worker's answer,
+# the key they are signed under (worker/datagram.py).
 KINDS = (
     "meas", "health", "snap", "cone", "alarm", "event", "session", "resend", "replay", "window",
+    "dgram", "dkey",
 )  # fmt: skip
 SOURCE_STATES = ("opening", "live", "stalled", "reconnecting", "failed", "ended")
 HEALTH_STATES = (*SOURCE_STATES, "lost")  # lost: the hub's word for a camera gone silent
@@ -137,6 +140,10 @@ def decode(frames: list[bytes]) -> Message:
             _snapshot(body, f"{kind}.{name}")
         elif kind == "replay":
             _replay(body, f"{kind}.{name}")
+        elif kind == "dgram" and not 0 < body["port"] < 65536:
+            raise ProtocolError(f"{kind}.{name}: field port is {body['port']} (1 to 65535)")
+        elif kind == "dkey" and len(body["key"]) != DKEY_BYTES:
+            raise ProtocolError(f"{kind}.{name}: field key of {len(body['key'])} bytes, not 32")
     return Message(kind, name, body)
 
 
@@ -163,12 +170,17 @@ SNAP_SCHEMA = {
 }
 RESEND_SCHEMA = {"camera": str, "from_seq": int, "to_seq": int}
 REPLAY_SCHEMA = {"camera": str, "from_seq": int, "next_seq": int, "bodies": list}
+DGRAM_SCHEMA = {"camera": str, "port": int}
+DKEY_SCHEMA = {"camera": str, "key": bytes}
+DKEY_BYTES = 32
 SCHEMAS = {
     "meas": MEAS_SCHEMA,
     "health": HEALTH_SCHEMA,
     "snap": SNAP_SCHEMA,
     "resend": RESEND_SCHEMA,
     "replay": REPLAY_SCHEMA,
+    "dgram": DGRAM_SCHEMA,
+    "dkey": DKEY_SCHEMA,
 }
 
 # Fields a body may leave out (or send as nil) but that the hub and its rules use when there:
@@ -184,7 +196,7 @@ OPTIONAL = {
         "last_error": STR, "last_frame_s": NUM, "frame_size": SIZE, "calib_size": SIZE,
         "host": STR, "pid": INT, "started_s": NUM, "version": STR,
         "spool_messages": INT, "spool_s": NUM, "spool_bytes": INT, "spool_oldest_seq": INT,
-        "spool_evicted": INT,
+        "spool_evicted": INT, "datagram_hubs": INT, "datagrams_sent": INT,
     },
     "replay": {"oldest_seq": INT, "newest_seq": INT},
 }  # fmt: skip

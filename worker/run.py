@@ -30,13 +30,14 @@ from db.calibration import Calibration, CalibrationError, camera_calibration
 from db.errors import TopsideError
 from db.site import SITE_ENV, Camera, Site, camera_endpoint
 from db.sitefile import SiteError, parse_site
+from worker.datagram import DatagramSender
 from worker.detect import to_gray
 from worker.health import STALL_S, Health, image_stats, marker_side_px, one_line, source_state
 from worker.measure import CORNERS, METHODS, CameraMeasurer, warm_up
 from worker.notify import Notifier, watchdog_interval_s
 from worker.protocol import HEARTBEAT_S, ProtocolError, decode, encode, pair_body, replay_body
 from worker.security import KeysError, secure_worker
-from worker.snapshot import MAX_WIDTH_PX, SNAPSHOT_S, annotate, snapshot_body
+from worker.snapshot import SNAPSHOT_S, annotate, fitted, snapshot_body
 from worker.sources import (
     RATES,
     EndOfSource,
@@ -60,6 +61,7 @@ MAX_SUBSCRIPTION_BYTES = 1024  # a subscription is a topic prefix (at most 128 b
 # a subscriber that stops reading costs a bounded amount of memory, never all of it.
 SEND_HWM = 1000
 RECV_HWM = 100  # subscriptions queued unread; a peer sending more is not read faster
+SNAPSHOT_LINK_SHARE = 0.5  # on a slow link a snapshot takes at most this share of a frame's time
 # A link that carries nothing (a radio link down) is dropped after this and connected anew
 # when it is back, rather than left to TCP's back-off; what it missed is in the spool.
 LINK_PING_MS, LINK_TIMEOUT_MS = 1000, 5000
@@ -296,6 +298,8 @@ class Worker:
         self.notifier = Notifier()
         self.fast = False
         self.subscribed = False
+        # the measurements also as datagrams, to the hubs that ask (site: datagrams = true)
+        self.datagrams = DatagramSender(cam.id) if cam.datagrams else None
 
     def _new_measurer(self) -> CameraMeasurer:
         c = self.config
@@ -391,6 +395,8 @@ class Worker:
                 grabber.join(JOIN_S)
             sock.close(LINGER_MS)
             ctx.term()
+            if self.datagrams is not None:
+                self.datagrams.close()
             self.notifier.close()
         self.log(f"worker {c.camera.id}: stopped after {self.health.frames} frames")
         return 0
@@ -447,6 +453,8 @@ class Worker:
                 ready = True
             if now >= next_beat:
                 self.health.spool = self.spool.health()
+                if self.datagrams is not None:
+                    self.health.spool |= self.datagrams.health()
                 body = self.health.body(now, time.time(), state)
                 self._send(sock, encode("health", self.config.camera.id, body))
                 next_beat = max(next_beat + HEARTBEAT_S, now + HEARTBEAT_S / 2)
@@ -456,31 +464,51 @@ class Worker:
 
     def _subscriptions(self, sock: zmq.Socket, grabber: Grabber | None) -> None:
         """Drains XPUB's subscription messages (the first opens a fast file's gate) and the
-        hubs' resend requests, answered from the spool."""
+        hubs' requests: resend (answered from the spool), dgram (datagrams asked for)."""
         while True:
             try:
-                frames = sock.recv_multipart(zmq.NOBLOCK)
+                parts = sock.recv_multipart(zmq.NOBLOCK, copy=False)
             except zmq.Again:
                 return
+            frames = [p.bytes for p in parts]
             if len(frames) == 1 and frames[0][:1] == b"\x01":
                 self.subscribed = True
                 if grabber is not None:
                     grabber.gate.set()
             elif len(frames) == 2:
-                self._resend(sock, frames)
+                self._request(sock, frames, parts[0])
 
-    def _resend(self, sock: zmq.Socket, frames: list[bytes]) -> None:
-        """A hub's resend request (for this camera; other cameras' are not ours): what the
-        spool has of the range, one batch; the hub asks for the rest."""
+    def _request(self, sock: zmq.Socket, frames: list[bytes], first: zmq.Frame) -> None:
+        """A hub's request (for this camera; other cameras' are not ours). resend: what the
+        spool has of the range, one batch (the hub asks for the rest). dgram: datagrams to
+        the asking link's peer at the port it names, and this run's key in answer."""
         try:
             msg = decode(frames)
         except ProtocolError as exc:
             self.health.record_error(f"a request from a hub: {exc}")
             return
-        if msg.kind != "resend" or msg.name != self.config.camera.id:
+        cam = self.config.camera.id
+        if msg.name != cam:
             return
-        answer = self.spool.answer(msg.body["from_seq"], msg.body["to_seq"])
-        self._send(sock, encode("replay", msg.name, replay_body(msg.name, answer)))
+        if msg.kind == "resend":
+            answer = self.spool.answer(msg.body["from_seq"], msg.body["to_seq"])
+            self._send(sock, encode("replay", msg.name, replay_body(msg.name, answer)))
+        elif msg.kind == "dgram":
+            if self.datagrams is None:
+                self.health.record_error(
+                    "a hub asked for datagrams; this camera has none in the site file "
+                    "(datagrams = true under its [[camera]])"
+                )
+                return
+            try:
+                peer = first.get("Peer-Address")
+            except zmq.ZMQError:
+                peer = ""
+            why = self.datagrams.asked(peer, msg.body["port"], time.monotonic())
+            if why is not None:
+                self.health.record_error(f"datagrams: {why}")
+                return
+            self._send(sock, encode("dkey", cam, {"camera": cam, "key": self.datagrams.key}))
 
     def _send(self, sock: zmq.Socket, frames: list[bytes]) -> None:
         # zmq.Again: no peer can take it now; a subscriber that is behind loses messages
@@ -510,6 +538,8 @@ class Worker:
             self.health.record_bad_frame(now, text, size)
             return
         self._send(sock, frames)
+        if self.datagrams is not None:
+            self.datagrams.send(frames[1], time.monotonic())
         self.spool.add(self.meas_seq, frame.t_s, frames[1])
         self.meas_seq += 1
         proc_ms = 1000.0 * (time.perf_counter() - t0)
@@ -525,16 +555,19 @@ class Worker:
         self.snap_due_s = frame.t_s + SNAPSHOT_S if late else due + SNAPSHOT_S
         t0 = time.perf_counter()
         try:
-            image = annotate(
-                frame.image,
-                result.detections,
-                result.pairs,
-                self.site_pairs,
-                self.measurer.expected_ids,
-                max_width_px=MAX_WIDTH_PX,  # a full-width camera view's (worker/snapshot.py)
+            image, jpeg = fitted(
+                lambda width_px: annotate(
+                    frame.image,
+                    result.detections,
+                    result.pairs,
+                    self.site_pairs,
+                    self.measurer.expected_ids,
+                    max_width_px=width_px,  # MAX_WIDTH_PX: a full-width camera view's
+                ),
+                self._snapshot_budget_bytes(),
             )
             body = snapshot_body(
-                self.config.camera.id, self.snap_seq, frame.t_s, frame.index, image
+                self.config.camera.id, self.snap_seq, frame.t_s, frame.index, image, jpeg
             )
             frames = encode("snap", self.config.camera.id, body)
         except Exception as exc:  # a snapshot that fails must not stop the measurements
@@ -545,6 +578,15 @@ class Worker:
         self._send(sock, frames)
         self.snap_seq += 1
         self.health.record_snapshot(1000.0 * (time.perf_counter() - t0))
+
+    def _snapshot_budget_bytes(self) -> float | None:
+        """On a slow link (the site's link_kbps): what passes it in half the time between
+        two frames, so the next measurement does not wait behind the snapshot."""
+        kbps = self.config.camera.link_kbps
+        if kbps is None:
+            return None
+        fps = max(self.health.fps(time.monotonic()), 1.0)
+        return kbps * 1000.0 / 8.0 * SNAPSHOT_LINK_SHARE / fps
 
 
 def meas_body(camera: str, seq: int, frame: Frame, result) -> dict:

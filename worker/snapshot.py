@@ -89,8 +89,27 @@ def encode_jpeg(image: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
     return buf.tobytes()
 
 
-def snapshot_body(camera: str, seq: int, t_s: float, frame: int, image: np.ndarray) -> dict:
-    """The body of `snap.CAMERA` for an annotated image."""
+# Smaller snapshots for a slow link, largest first: (width px, JPEG quality).
+SMALLER = ((640, JPEG_QUALITY), (480, JPEG_QUALITY), (320, JPEG_QUALITY), (320, 50), (240, 40))
+
+
+def fitted(draw, budget_bytes: float | None) -> tuple[np.ndarray, bytes]:
+    """The annotated image and its JPEG: draw(max_width_px) at MAX_WIDTH_PX, or, when its JPEG
+    is over budget_bytes, the first of SMALLER within it (the last if none is)."""
+    image = draw(MAX_WIDTH_PX)
+    jpeg = encode_jpeg(image)
+    for width_px, quality in SMALLER:
+        if budget_bytes is None or len(jpeg) <= budget_bytes:
+            break
+        image = draw(width_px)
+        jpeg = encode_jpeg(image, quality)
+    return image, jpeg
+
+
+def snapshot_body(
+    camera: str, seq: int, t_s: float, frame: int, image: np.ndarray, jpeg: bytes | None = None
+) -> dict:
+    """The body of `snap.CAMERA` for an annotated image (and its JPEG, when made already)."""
     return {
         "camera": camera,
         "seq": seq,
@@ -98,7 +117,7 @@ def snapshot_body(camera: str, seq: int, t_s: float, frame: int, image: np.ndarr
         "frame": int(frame),
         "width_px": int(image.shape[1]),
         "height_px": int(image.shape[0]),
-        "jpeg": encode_jpeg(image),
+        "jpeg": encode_jpeg(image) if jpeg is None else jpeg,
     }
 
 

@@ -80,6 +80,17 @@ def positive(text: str) -> float:
     return value
 
 
+def port_number(text: str) -> int:
+    """An argparse type: a TCP/UDP port, 0 (any free one) to 65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: '{text}'") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 0 to 65535, got {text}")
+    return value
+
+
 def emit(args: argparse.Namespace, data: object, text: str) -> None:
     """Prints `text`, or `data` as JSON with --json."""
     if getattr(args, "json", False):

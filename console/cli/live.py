@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from console.cli.common import command, emit, positive
+from console.cli.common import command, emit, port_number, positive
 from db.errors import TopsideError
 from db.site import SITE_ENV
 
@@ -135,6 +135,15 @@ def hub_arguments(p: argparse.ArgumentParser) -> None:
         help="CURVE: accept only the worker keys listed in DIR/authorized/, encrypted "
         "(topside keys makes DIR; default: plain, for workers on this box)",
     )
+    p.add_argument(
+        "--datagram-port",
+        type=port_number,
+        default=0,
+        metavar="PORT",
+        help="the UDP port for the measurements of cameras with datagrams = true in the site "
+        "file (a drone's radio link), on each address of this host that faces one; default 0: "
+        "one the system picks, said in the hub's log; the workers must reach it",
+    )
     p.add_argument("--seconds", type=positive, help="stop after this long (tests, demos)")
     p.add_argument(
         "--log-level",
@@ -179,6 +188,7 @@ def cmd_hub(args: argparse.Namespace) -> int:
             latency_s=args.latency_ms / 1000.0,
             control=None if args.control == "none" else (args.control or ""),
             keys=args.keys,
+            datagram_port=args.datagram_port,
             log_level=args.log_level,
         )
     except KeysError as exc:

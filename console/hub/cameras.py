@@ -5,7 +5,7 @@ numbers the console and the alarm rules show. The hub records and publishes; thi
 from __future__ import annotations
 
 import math
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +23,8 @@ MAX_PX = 10_000.0  # a marker side, px: positive and within any sensor
 MAX_REPROJ_PX = 1000.0
 PAIR_SMOOTH_S = 0.5  # a pair's marker size and sigma for the rules: medians over this long
 PAIR_SMOOTH_N = 64  # ... of at most this many measurements
+TAKEN = 4096  # a datagram camera's newest measurements, by (seq, capture time): taken once
+FILL_SEQS = 512  # a seq this far behind the newest, never taken, fills in (one way lost it)
 
 
 @dataclass
@@ -49,16 +51,25 @@ class CameraView:
     newest_t_s: dict[str, float] = field(default_factory=dict)  # per kind, its newest t_s
     restarts_s: dict[str, float] = field(default_factory=dict)  # per kind, when seen anew
     stale: int = 0  # messages dropped: a seq gone back or repeated, not a restart
+    # Its measurements come two ways (the link and datagrams): each is taken once, the first
+    # to come; one the faster way lost may come after newer ones ("filled").
+    datagrams: bool = False
+    taken: OrderedDict = field(default_factory=OrderedDict)  # (seq, t_s) -> when first came
     _pair_recent: dict[str, deque] = field(default_factory=dict)  # pair -> (hub s, px, sigma)
 
     def accept(self, kind: str, seq: int, t_s: float, now: float) -> str:
         """Whether a message's seq is to be taken: "new" (gaps counted), "restarted" (its
         worker started again: a seq back near the start, a time past every one before, and
         not again within RESTART_MIN_S), or "stale" (a replay, a repeat, a seq going back:
-        dropped, counted in `stale`). The one check of seqs (a catch-up calls it too)."""
+        dropped, counted in `stale`); for a camera sending datagrams, "filled" (a measurement
+        behind the newest, which the caller has made sure was not taken before: one way lost
+        it, the other brought it). The one check of seqs (a catch-up calls it too)."""
         last = self.last_seq.get(kind)
         newest = self.newest_t_s.get(kind, -math.inf)
         if last is not None and seq <= last:
+            if self.datagrams and kind == "meas" and last - seq < FILL_SEQS and t_s <= newest:
+                self.lost_messages = max(0, self.lost_messages - 1)  # counted as a gap before
+                return "filled"
             again_s = now - self.restarts_s.get(kind, -math.inf)
             if t_s <= newest or seq >= RESTART_SEQ or again_s < RESTART_MIN_S:
                 self.stale += 1
@@ -71,6 +82,12 @@ class CameraView:
             return "restarted"
         self.newest_t_s[kind] = max(newest, t_s)
         return "restarted" if self.sequence(kind, seq, now) else "new"
+
+    def take(self, key: tuple[int, float], now: float) -> None:
+        """A measurement (seq, capture time) taken, from whichever way brought it first."""
+        self.taken[key] = now
+        if len(self.taken) > TAKEN:
+            self.taken.popitem(last=False)
 
     def sequence(self, kind: str, seq: int, now: float) -> bool:
         """A message's seq: counts the ones missed; True when it went back (the worker

@@ -41,6 +41,7 @@ from console.hub.control import (
     local_endpoint,
     local_operator,
 )
+from console.hub.datagrams import DatagramPort, facing_address
 from console.hub.drones import DroneTimer, HandoverWatch, drone_conditions
 from console.hub.epochs import EpochBuffer, closed_epochs
 from console.hub.lock import StoreLock, StoreLockedError
@@ -122,6 +123,7 @@ class HubStats:
     impostors: int = 0  # messages of one camera from another's link, refused
     implausible: int = 0  # measurements of pairs not the site's or values out of range
     events_held: int = 0  # camera events over the rate, not recorded
+    datagrams_refused: int = 0  # datagrams too large, not ours, not signed by a camera's key
     last_error: str | None = None
 
 
@@ -143,6 +145,7 @@ class Hub:
         latency_s: float = LATENCY_S,
         window_s: float = 1.0 / 30.0,
         keys: str | os.PathLike | None = None,
+        datagram_port: int = 0,
     ):
         self.site = site
         self.store_path = db_path(store)
@@ -161,8 +164,10 @@ class Hub:
         self.sub = self.links = self.pub = self.control = self.auth = None
         self.operators = self.control_links = None
         self.db = None
+        self.dgram: DatagramPort | None = None  # the cameras that send datagrams too
         try:
             self._open_sockets(keys)
+            self._open_datagrams(datagram_port)
             self.db = open_store(self.store_path)
             self.site_id = site_id_for(self.db, site)
             self.session_id, self.resumed = open_session(self.db, self.site_id, new=new_session)
@@ -180,7 +185,7 @@ class Hub:
         self.tracker = ConeTracker(site)
         self.setdown = SetDown(site)
         self.epochs = EpochBuffer(window_s, latency_s)
-        self.cameras = {c.id: CameraView() for c in site.cameras}
+        self.cameras = {c.id: CameraView(datagrams=c.datagrams) for c in site.cameras}
         self.catchup = CatchUp(
             self.cameras,
             lambda m, seq, received_s: self.recorder.pair(m, seq, received_s, late=True),
@@ -243,6 +248,9 @@ class Hub:
             "resumed" if self.resumed else "new", publish, control or "none",
             self.store_path, os.getpid(),
         )  # fmt: skip
+        if self.dgram is not None:
+            log.info("datagrams of cameras %s: UDP %s", ", ".join(self.dgram.lanes),
+                     ", ".join(self.dgram.bound))  # fmt: skip
 
     @property
     def buffer(self) -> list:
@@ -269,7 +277,7 @@ class Hub:
         self.sub.setsockopt(zmq.HEARTBEAT_IVL, LINK_PING_MS)
         self.sub.setsockopt(zmq.HEARTBEAT_TIMEOUT, LINK_TIMEOUT_MS)
         self.sub.setsockopt(zmq.CONNECT_TIMEOUT, CONNECT_TIMEOUT_MS)
-        for kind in (b"meas.", b"health.", b"snap.", b"replay."):
+        for kind in (b"meas.", b"health.", b"snap.", b"replay.", b"dkey."):
             self.sub.send(b"\x01" + kind)
         # One monitor (a socket has one): links made (each one's file descriptor tells which
         # endpoint, so which camera, a message came from), links that close, and with CURVE
@@ -317,7 +325,33 @@ class Hub:
                     "endpoint in the site file or pass --connect tcp://HOST:PORT"
                 ) from None
 
+    def _open_datagrams(self, port: int) -> None:
+        """A UDP socket on each address of this host that faces a camera sending datagrams
+        (a camera whose host does not resolve sends over its link alone, and is told of)."""
+        facing = {}
+        for c in self.site.cameras:
+            if c.datagrams:
+                endpoint = camera_endpoint(self.site, c)
+                address = facing_address(endpoint)
+                if address is None:
+                    log.warning("camera %s: no route to %s: its datagrams are not asked for, "
+                                "its link carries everything", c.id, endpoint)  # fmt: skip
+                else:
+                    facing[c.id] = address
+        if not facing:
+            return
+        try:
+            self.dgram = DatagramPort(facing, port)
+        except OSError as exc:
+            raise HubError(
+                f"cannot bind UDP port {port} for the datagrams of cameras "
+                f"{', '.join(facing)} ({exc.strerror}): free it or pass --datagram-port 0 "
+                "(any free port)"
+            ) from None
+
     def _close_sockets(self) -> None:
+        if self.dgram is not None:
+            self.dgram.close()
         if self.sub is not None and self.links is not None:
             self.sub.disable_monitor()
             self.links.close(0)
@@ -352,6 +386,8 @@ class Hub:
             poller.register(self.control, zmq.POLLIN)
         if self.control_links is not None:
             poller.register(self.control_links, zmq.POLLIN)
+        for fd in self.dgram.filenos() if self.dgram is not None else []:
+            poller.register(fd, zmq.POLLIN)
         self.recorder.start_writer(lambda: open_store(self.store_path).conn)
         notifier = notify.Notifier()
         notifier.ready(f"recording session {self.session_id}")
@@ -364,6 +400,8 @@ class Hub:
                 events = dict(poller.poll(20))
                 if self.sub in events:
                     self._drain_sub()
+                if self.dgram is not None and any(fd in events for fd in self.dgram.filenos()):
+                    self._drain_datagrams()
                 if self.pub in events:
                     self.lvc.subscriptions()
                 if self.links in events:
@@ -395,6 +433,25 @@ class Hub:
             except Exception as exc:  # a message the decoder let through must not stop the hub
                 self._decode_error(f"handling a message failed: {exc!r}"[:500], now)
                 log.exception("handling a message failed")
+
+    def _drain_datagrams(self) -> None:
+        """The datagrams come: each checked one's measurements handled as if from its camera's
+        link (a seq the link brought first is not taken twice)."""
+        now = time.time()
+        for d in self.dgram.drain(lambda text, sender: self._datagram_refused(text, sender, now)):
+            for body in reversed(d.bodies):  # oldest first, as the link would bring them
+                try:
+                    self.handle([protocol.topic("meas", d.camera), body], now, d.camera, True)
+                except Exception as exc:  # as on the link: a message must not stop the hub
+                    self._decode_error(f"handling a datagram failed: {exc!r}"[:500], now)
+                    log.exception("handling a datagram failed")
+
+    def _datagram_refused(self, text: str, sender: str | None, now: float) -> None:
+        self.stats.datagrams_refused += 1
+        self._say(
+            now, "security", "hub", f"refused a datagram{f' from {sender}' if sender else ''}: "
+            f"{text}", {"count": self.stats.datagrams_refused},
+        )  # fmt: skip
 
     def _relink(self, now: float) -> None:
         """The subscriber's links: made (the fd's camera), closed, retried. ZeroMQ connects again
@@ -467,15 +524,24 @@ class Hub:
 
     # ------------------------------------------------------------ messages
 
-    def handle(self, frames: list[bytes], received_s: float, source: str | None = None) -> None:
-        """One worker's message, from a link that speaks for camera `source` (None: any)."""
+    def handle(
+        self,
+        frames: list[bytes],
+        received_s: float,
+        source: str | None = None,
+        datagram: bool = False,
+    ) -> None:
+        """One worker's message, from a link that speaks for camera `source` (None: any), or
+        from a datagram signed by that camera's worker (only `meas`)."""
         self.stats.received += 1
         try:
             msg = protocol.decode(frames)
         except ProtocolError as exc:
             self._decode_error(str(exc), received_s)
             return
-        if msg.kind not in ("meas", "health", "snap", "replay"):
+        if msg.kind not in ("meas", "health", "snap", "replay", "dkey"):
+            return
+        if datagram and msg.kind != "meas":
             return
         view = self.cameras.get(msg.name)
         if view is None:
@@ -510,7 +576,23 @@ class Hub:
         if msg.kind == "replay":
             self.catchup.replayed(msg, received_s)  # recorded late: not tracked, no alarm
             return
+        if msg.kind == "dkey":
+            if self.dgram is not None and self.dgram.keyed(msg.name, body["key"]):
+                self._say(
+                    received_s, "datagrams", msg.name,
+                    f"camera {msg.name}: its worker sends datagrams (a new run's key)",
+                )  # fmt: skip
+            return
         seq = body["seq"]
+        if msg.kind == "meas" and self.dgram is not None and msg.name in self.dgram.lanes:
+            first_s = view.taken.get((seq, body["t_s"]))
+            if first_s is not None:  # brought first by the other way: the link or a datagram
+                if not datagram:  # the link's seqs are the catch-up's to follow, in order
+                    self.catchup.live(msg.name, seq, body["t_s"], first_s)
+                return
+            view.take((seq, body["t_s"]), received_s)
+            if datagram:
+                self.dgram.lanes[msg.name].first += 1
         verdict = view.accept(msg.kind, seq, float(body["t_s"]), received_s)
         if verdict == "stale":
             self._say(
@@ -528,8 +610,10 @@ class Hub:
             self._say(received_s, "camera", msg.name, f"camera {msg.name} is back")
             log.info("camera %s is back", msg.name)
         if msg.kind == "meas":
-            view.measured(body, received_s)
-            self.catchup.live(msg.name, seq, body["t_s"], received_s)
+            if verdict != "filled":
+                view.measured(body, received_s)
+            if not datagram:
+                self.catchup.live(msg.name, seq, body["t_s"], received_s)
             for m in protocol.measurements(msg):
                 view.pair_seen(m, received_s)
                 self.recorder.pair(m, seq, received_s)
@@ -566,7 +650,7 @@ class Hub:
             if change is not None:
                 self._say(received_s, "camera", msg.name, *change)
                 log.info(change[0])
-            link = self.catchup.link(msg.name)  # the link's latency and loss, as the hub sees
+            link = self._link(msg.name)  # the link's latency and loss, as the hub sees
             self.recorder.health({**body, "link": link}, received_s)
             self._publish(
                 "health", msg.name, {**body, **view.seen_by_hub(), "lost": False, "link": link}
@@ -574,6 +658,10 @@ class Hub:
         else:
             self.recorder.snapshot(body, received_s)
             self.lvc.send(frames)
+
+    def _link(self, camera: str) -> dict:
+        link = self.catchup.link(camera)
+        return link if self.dgram is None else {**link, **self.dgram.link(camera)}
 
     def _resend(self, frames: list[bytes]) -> None:
         """A catch-up request up the subscriber link to every worker (each answers only its
@@ -619,6 +707,9 @@ class Hub:
         if self._unlinked:
             self._relink_dropped(now)
         self.catchup.tick(now)
+        if self.dgram is not None:
+            for frames in self.dgram.asks(now):
+                self._resend(frames)
         if any(view.lost for view in self.cameras.values()):
             self.recorder.hold_snapshots(now)  # what the other cameras see meanwhile
         for name, view in self.cameras.items():
@@ -970,7 +1061,9 @@ class Hub:
             "subscriptions_refused": self.lvc.refused,
             "last_error": self.stats.last_error,
             "lost_messages": {k: v.lost_messages for k, v in self.cameras.items()},
-            "links": self.catchup.bodies(),
+            "links": {c: self._link(c) for c in self.cameras},
+            "datagrams": None if self.dgram is None else self.dgram.bound,
+            "datagrams_refused": self.stats.datagrams_refused,
             "stale_messages": {k: v.stale for k, v in self.cameras.items()},
             "impostors": self.stats.impostors,
             "implausible": self.stats.implausible,
