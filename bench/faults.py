@@ -1051,12 +1051,20 @@ def outages(scenario: str, fps: float, seconds: tuple[float, ...], emit) -> None
         100, initial_indent="  ", subsequent_indent="  "))  # fmt: skip
 
 
-def radio(scenario: str, fps: float, steady_s: float, cut_s: float, emit) -> None:
+def radio(
+    scenario: str, fps: float, steady_s: float, cut_s: float, emit, datagrams: bool = True
+) -> None:
     """drone-a's worker behind RadioLink: the link's latency and loss as the hub sees them,
-    capture to fused cone at a console, then a cut of cut_s and what it lost."""
+    capture to fused cone at a console, then a cut of cut_s and what it lost. datagrams: the
+    camera's datagrams = true and link_kbps the link's (else the ZeroMQ link alone)."""
     emit("")
+    how = (
+        "with datagrams beside the link, link_kbps 2000"
+        if datagrams
+        else "the ZeroMQ link alone, no datagrams, full snapshots"
+    )
     emit(f"Radio link (drone-a's worker in its own network namespace, {fps:g} fps; each way "
-         "100 +- 50 ms, 5 % loss, 2 Mbit/s):")  # fmt: skip
+         f"100 +- 50 ms, 5 % loss, 2 Mbit/s), {how}:")  # fmt: skip
     try:
         link = RadioLink(f"b{os.getpid() % 100000}")
     except NetworkError as exc:
@@ -1064,7 +1072,7 @@ def radio(scenario: str, fps: float, steady_s: float, cut_s: float, emit) -> Non
         return
     try:
         with tempfile.TemporaryDirectory(prefix="topside-radio-") as tmp:
-            s = RadioSession(link, Path(tmp), scenario, fps)
+            s = RadioSession(link, Path(tmp), scenario, fps, datagrams=datagrams)
             cam = s.CAMERA
             sql = "select count(*) from pair_measurements where camera = ? and t_s > ?"
             try:
@@ -1081,9 +1089,16 @@ def radio(scenario: str, fps: float, steady_s: float, cut_s: float, emit) -> Non
                 emit(f"  steady {steady_s:.0f} s: capture to hub p50 {p50:.0f} "
                      f"ms, p99 {p99:.0f} ms; capture to fused cone at a "
                      f"console p50 {percentile(cone, 50):.0f} ms, p99 {percentile(cone, 99):.0f} "
+                     f"ms, max {percentile(cone, 100):.0f} "
                      f"ms ({len(cone)} states); seqs missed live {steady.get('lost_live')} of "
                      f"{steady.get('received', 0) + steady.get('lost_live', 0)}; packets carried "
                      f"{link.carried}, dropped {link.dropped}")  # fmt: skip
+                if datagrams:
+                    loss = steady.get("datagram_loss")
+                    emit(f"  datagrams: {steady.get('datagrams')} received, "
+                         f"{steady.get('datagram_first')} measurements first by one; the "
+                         f"radio's loss by their counters "
+                         f"{'-' if loss is None else f'{100 * loss:.1f} %'}")  # fmt: skip
                 link.cut()
                 time.sleep(cut_s)
                 link.restore()
@@ -1149,7 +1164,8 @@ def main(argv: list[str] | None = None) -> int:
         emit("")
         outages(args.scenario, args.fps, (5.0, 60.0), emit)
     if "radio" in sections:
-        radio(args.scenario, 10.0, 60.0, 30.0, emit)
+        radio(args.scenario, 10.0, 60.0, 30.0, emit, datagrams=False)
+        radio(args.scenario, 10.0, 60.0, 30.0, emit, datagrams=True)
     emit(f"({time.time() - t0:.0f} s)")
     out = args.out or RESULTS / f"faults-{env['git_commit'] or 'unknown'}.txt"
     out.parent.mkdir(parents=True, exist_ok=True)

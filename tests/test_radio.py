@@ -1,7 +1,8 @@
 """A drone's worker behind a radio link (bench/faults.py RadioLink: its own network namespace,
 a veth pair to the hub's namespace with netem's 100 +- 50 ms delay, 5 % loss and 2 Mbit/s):
 nothing it measures is lost, across a cut of the link too, and the hub's health of the
-camera shows the link's latency and loss. The cut outlasts the links' heartbeat timeout, so
+camera shows the link's latency and loss; the camera's datagrams (docs/protocol.md) bring
+measurements first and show the radio's loss before the cut. The cut outlasts the links' heartbeat timeout, so
 the connection drops and the hub must ask the worker's spool (a cut inside the timeout is
 bridged by TCP alone, and tests nothing of the catch-up). The 30 s cut: bench/faults.py."""
 
@@ -46,6 +47,7 @@ def test_a_worker_behind_a_lossy_radio_link_loses_nothing_across_a_cut(tmp_path)
         s = RadioSession(link, tmp_path, SCENARIO, FPS)
         try:
             assert wait_for(lambda: rows_after(s, 0.0) >= 50, 300), f"no rows: see {tmp_path}"
+            before_cut = wait_for(lambda: (h := s.link_health()).get("datagrams") and h, 30)
             link.cut()
             time.sleep(CUT_S)  # the cut itself: the worker measures on, nothing gets through
             link.restore()
@@ -70,4 +72,8 @@ def test_a_worker_behind_a_lossy_radio_link_loses_nothing_across_a_cut(tmp_path)
     assert health["latency_ms_p50"] > 50.0  # netem's least delay: the link shows in it
     assert health["lost_live"] > 0 and health["recovered"] == health["lost_live"]
     assert health["gone"] == 0
+    # The datagrams beside the link (the site's datagrams = true): some measurements came first
+    # by one, and their counters show the radio's own loss (5 %)
+    assert health["datagram_first"] > 0
+    assert before_cut and 0.0 <= before_cut["datagram_loss"] < 0.2, before_cut
     assert cone_ms, "no cone state reached a console through the hub"

@@ -328,3 +328,25 @@ def test_any_camera_id_is_taken_only_when_it_can_name_a_file(tmp_path):
         assert "/" not in name and "\0" not in name and len(name) <= MAX_ID_CHARS
 
     check()
+
+
+def test_a_radio_cameras_datagrams_and_link_rate_are_read_and_checked(tmp_path):
+    """datagrams (a boolean) and link_kbps (1 to 10^7) on a camera: read, written back the
+    same, and refused with the field's name when of the wrong kind or out of range."""
+    from dataclasses import replace
+
+    from db.sitefile import site_to_toml
+
+    radio = 'id = "cam1"\ndatagrams = true\nlink_kbps = 2000\n'
+    site = parse_site(write_site(tmp_path, example_text().replace('id = "cam1"\n', radio, 1)))
+    cam1 = site.camera("cam1")
+    assert cam1.datagrams is True and cam1.link_kbps == 2000.0
+    assert [c.datagrams for c in site.cameras if c.id != "cam1"] == [False] * (
+        len(site.cameras) - 1
+    )
+    again = parse_site(write_site(tmp_path, site_to_toml(site)))
+    assert replace(again, path=site.path) == site
+    bad = 'id = "cam1"\ndatagrams = "yes"\nlink_kbps = 0\n'
+    out = "\n".join(problems(write_site(tmp_path, example_text().replace('id = "cam1"\n', bad, 1))))
+    assert "camera[0].datagrams: must be bool, got 'yes'" in out
+    assert "camera[0].link_kbps: a link of 0 kbit/s: give 1 to 10000000" in out

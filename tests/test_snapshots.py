@@ -264,3 +264,28 @@ def test_every_snapshot_is_kept_while_a_camera_is_lost(hub_here):
     assert any("camera cam2: no heartbeat" in t for t in texts)
     frames = sorted(r["frame"] for r in hub_here.db["snapshots"].rows)
     assert frames == list(range(50))
+
+
+def test_a_slow_links_snapshot_is_made_small_enough_to_pass_between_two_frames(real_data):
+    """A real photograph's snapshot: 960 px wide without a budget; under the budget of a
+    2 Mbit/s link at 10 fps (half of 0.1 s, 12.5 kB) a smaller one within it, still a JPEG of
+    the whole view; the smallest under a budget none meets."""
+    from worker.snapshot import MAX_WIDTH_PX, SMALLER, fitted
+
+    photo = cv2.imread(str(real_data / "aruco" / "singlemarkersoriginal.jpg"))
+    assert photo is not None
+
+    def draw(width_px: int):
+        h, w = photo.shape[:2]
+        scale = min(1.0, width_px / w)
+        return cv2.resize(photo, (round(w * scale), round(h * scale)))
+
+    full, jpeg = fitted(draw, None)
+    assert full.shape[1] == min(MAX_WIDTH_PX, photo.shape[1])
+    budget = 2e6 / 8 * 0.5 / 10.0
+    small, small_jpeg = fitted(draw, budget)
+    assert len(jpeg) > budget >= len(small_jpeg), (len(jpeg), len(small_jpeg))
+    assert small_jpeg.startswith(b"\xff\xd8") and small.shape[1] < full.shape[1]
+    assert abs(small.shape[0] / small.shape[1] - full.shape[0] / full.shape[1]) < 0.01
+    tiny, _ = fitted(draw, 10.0)
+    assert tiny.shape[1] == SMALLER[-1][0]
