@@ -22,7 +22,7 @@ from db.sitefile import parse_site, site_to_toml
 from tests.test_hostile_hub import CAMERA, OTHER, PAIRS, Hub, Worker
 from tests.test_live import TOPSIDE, stop
 from worker import protocol
-from worker.datagram import MAX_DATAGRAM_BYTES, DatagramError, seal, unseal
+from worker.datagram import MAX_DATAGRAM_BYTES, DatagramError, hub_key, seal, unseal
 
 GOOD_DX_M, FORGED_DX_M = 0.02, 0.7
 
@@ -39,8 +39,8 @@ def site(tmp_path):
 
 
 class DatagramWorker(Worker):
-    """A worker by hand: an XPUB on drone-d2's endpoint (it hears the hub's asks), a key of
-    its own, and a UDP socket for datagrams to the port the hub asks with."""
+    """A worker by hand: an XPUB on drone-d2's endpoint (it hears the hub's requests), a run
+    key of its own, and a UDP socket for datagrams to the port and nonce the hub asks with."""
 
     def __init__(self, site):
         self.camera = CAMERA
@@ -52,19 +52,36 @@ class DatagramWorker(Worker):
         self.key = secrets.token_bytes(32)
         self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.port: int | None = None
+        self.nonce = b""
         self.n = 0
-        self.t0_s = time.time()
+        self.t0_s = self.started_s = time.time()
+        self.asks: list[dict] = []  # the hub's requests up the link, in order
 
-    def asked(self, timeout_s: float = 30.0) -> int:
-        """The hub's first ask for drone-d2's datagrams (beating meanwhile): its UDP port."""
+    def beat(self, name: str | None = None, **body) -> list[bytes]:
+        return super().beat(name, pid=4242, started_s=self.started_s, **body)
+
+    def heard(self, timeout_s: float = 0.2) -> None:
+        """The hub's requests that came up the link meanwhile (subscriptions aside)."""
+        while self.pub.poll(int(timeout_s * 1000)):
+            frames = self.pub.recv_multipart()
+            if len(frames) == 2:
+                self.asks.append({"topic": frames[0].decode(), **protocol.decode(frames).body})
+            timeout_s = 0.0
+
+    def asked(self, timeout_s: float = 30.0) -> None:
+        """The hub's first ask for drone-d2's datagrams (beating meanwhile), answered with the
+        run key."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             self.beat()
-            if self.pub.poll(200):
-                frames = self.pub.recv_multipart()
-                if len(frames) == 2 and frames[0] == f"dgram.{CAMERA}".encode():
-                    self.port = protocol.decode(frames).body["port"]
-                    return self.port
+            self.heard()
+            asks = [a for a in self.asks if a["topic"] == f"dgram.{CAMERA}"]
+            if asks:
+                self.port, self.nonce = asks[0]["port"], asks[0]["nonce"]
+                body = {"camera": CAMERA, "key": self.key, "pid": 4242,
+                        "started_s": self.started_s}  # fmt: skip
+                self.send(protocol.encode("dkey", CAMERA, body))
+                return
         raise AssertionError("the hub never asked for datagrams")
 
     def frames(self, seq: int, dx_m: float = GOOD_DX_M, camera: str = CAMERA) -> list[bytes]:
@@ -76,11 +93,14 @@ class DatagramWorker(Worker):
         body = {"camera": camera, "seq": seq, "frame": seq, "t_s": t_s, "pairs": [p]}
         return protocol.encode("meas", camera, body)
 
-    def datagram(self, *bodies: bytes, key: bytes | None = None, camera: str = CAMERA) -> None:
-        self.udp.sendto(
-            seal(key or self.key, camera, self.n, list(bodies)), ("127.0.0.1", self.port)
-        )
+    def datagram(self, *bodies: bytes, key: bytes | None = None, camera: str = CAMERA) -> bytes:
+        data = seal(key or hub_key(self.key, self.nonce), camera, self.n, list(bodies))
         self.n += 1
+        return self.again(data)
+
+    def again(self, data: bytes) -> bytes:
+        self.udp.sendto(data, ("127.0.0.1", self.port))
+        return data
 
     def close(self) -> None:
         self.udp.close()
@@ -98,21 +118,21 @@ def session_body(hub: Hub, test, timeout_s: float = 20.0) -> dict | None:
 
 
 def test_each_measurement_is_recorded_once_whichever_way_brings_it_first(site, tmp_path):
-    """Seqs 0-4 by the link only, 5-9 by a datagram and then the link, 10-14 the other way
-    round, 16 by a datagram before 15; seq 6 sent again in a datagram with another offset, 19
-    forged under another key, stern-a's under drone-d2's key. Each of 0-19 is recorded once,
-    with its true offset, none late, nothing counted stale, lost or restarted; the seven
-    datagrams that came first are counted so; the forged ones refused as security events."""
+    """Seqs 0-4 by the link only; 5-9 by a datagram and then the link; 10-14 the other way
+    round; 16 by a datagram before 15; 17-21 by datagrams alone while the link skips them (a
+    link that dropped), 19 lost both ways. Then seq 6 again in a datagram with another offset,
+    a datagram sent twice, 24 forged under another key, stern-a's under drone-d2's key, and
+    seq 7 again on the link. Each of 0-23 but 19 is recorded once with its true offset, none
+    late; only 19 is asked of the worker's spool; the repeats are refused as such, the forged
+    as security events, and nothing but 19 is counted lost; no restart."""
     hub = Hub(site, tmp_path)
     worker = DatagramWorker(site)
     try:
         worker.until_heard(hub)
         worker.asked()
-        worker.send(protocol.encode("dkey", CAMERA, {"camera": CAMERA, "key": worker.key}))
         keyed = "select count(*) from events where kind = 'datagrams'"
         assert hub.wait(keyed, 1) == 1, "the hub did not take the key"
-        f = [worker.frames(seq) for seq in range(20)]
-        rows = lambda: hub.count(PAIRS, CAMERA)  # noqa: E731
+        f = [worker.frames(seq) for seq in range(25)]
         for seq in range(0, 5):
             worker.send(f[seq])
         assert hub.wait(PAIRS, 5, CAMERA) == 5
@@ -130,20 +150,29 @@ def test_each_measurement_is_recorded_once_whichever_way_brings_it_first(site, t
         assert hub.wait(PAIRS, 17, CAMERA) == 17
         worker.send(f[15])
         worker.send(f[16])
+        for seq in (17, 18, 20, 21):  # the link is down; 19 is lost both ways
+            worker.datagram(f[seq][1])
+        twice = worker.datagram(f[22][1])
+        assert hub.wait(PAIRS, 22, CAMERA) == 22
+        worker.send(f[22])  # the link back: it skipped 17-21
+        worker.send(f[23])
+        assert hub.wait(PAIRS, 23, CAMERA) == 23
         worker.datagram(worker.frames(6, dx_m=FORGED_DX_M)[1])  # seq 6 again, another value
-        forged = worker.frames(19, dx_m=FORGED_DX_M)[1]
+        worker.again(twice)  # the same datagram again
+        forged = worker.frames(24, dx_m=FORGED_DX_M)[1]
         worker.datagram(forged, key=secrets.token_bytes(32))  # not under the camera's key
-        worker.datagram(worker.frames(19, camera=OTHER)[1], camera=OTHER)  # stern-a: no key
-        worker.send(f[17])
-        worker.send(f[18])
-        worker.send(f[19])
-        assert hub.wait(PAIRS, 20, CAMERA) == 20
+        worker.datagram(worker.frames(24, camera=OTHER)[1], camera=OTHER)  # stern-a: no key
+        worker.send(f[7])  # a repeat on the link of one a datagram brought first
         body = session_body(
             hub,
-            lambda b: b["links"][CAMERA].get("received") == 20 and b["datagrams_refused"] >= 2,
+            lambda b: (
+                b["links"][CAMERA].get("datagrams_replayed") == 1
+                and b["datagrams_refused"] >= 2
+                and b["stale_messages"][CAMERA] >= 1
+            ),
         )
-        assert body is not None, "no session message counted all 20 and the refusals"
-        assert rows() == 20
+        assert body is not None, "no session message counted the repeats and the refusals"
+        worker.heard(0.5)
     finally:
         worker.close()
     assert hub.close() == 0
@@ -152,18 +181,19 @@ def test_each_measurement_is_recorded_once_whichever_way_brings_it_first(site, t
         "select seq, late, dx_m from pair_measurements where camera = ? order by seq",
         [CAMERA],
     ))  # fmt: skip
-    assert [r[0] for r in got] == list(range(20))
+    assert [r[0] for r in got] == [s for s in range(24) if s != 19]
     assert all(late == 0 for _, late, _ in got)
     assert all(abs(dx - GOOD_DX_M) < 1e-9 for _, _, dx in got), got
     assert hub.count(PAIRS, OTHER) == 0
+    resends = [(a["from_seq"], a["to_seq"]) for a in worker.asks if a["topic"].startswith("resend")]
+    assert resends and set(resends) == {(19, 19)}, resends  # asked again while unanswered
     link = body["links"][CAMERA]
-    assert link["datagram_first"] == 7  # 5-9, 16 and 15
-    assert link["datagrams"] == 13  # 5-9, 10-14, 16, 15 and seq 6 again: all under the key
-    assert link["lost_live"] == 0 and link["missing"] == 0
-    assert body["lost_messages"][CAMERA] == 0
-    assert body["stale_messages"][CAMERA] == 0
-    odd = list(db.execute("select kind, text from events where kind in ('stale', 'worker')"))
-    assert odd == [], odd
+    assert link["datagram_first"] == 12  # 5-9, 16, 15, 17, 18, 20-22
+    assert link["datagrams"] == 18  # 5-9, 10-14, 16, 15, 17, 18, 20-22, seq 6 again
+    assert link["lost_live"] == 1 and link["missing"] == 1  # 19
+    assert body["lost_messages"][CAMERA] == 1  # 19
+    assert body["stale_messages"][CAMERA] == 1  # seq 7 again on the link (datagrams repeat)
+    assert not list(db.execute("select text from events where kind = 'worker'"))
     said = [t for (t,) in db.execute("select text from events where kind = 'security'")]
     assert any("signature does not check" in t for t in said), said
     assert any(f"camera '{OTHER}', which has given no key" in t for t in said), said
@@ -226,21 +256,34 @@ def test_any_bytes_are_a_datagram_or_one_line_why_not(data):
 
 
 def test_a_datagram_is_refused_when_large_foreign_garbled_or_not_signed():
+    """Each refusal names why, in one line; nothing but the header is read before the
+    signature checks."""
+    import hashlib
+    import hmac
+
     key, other = secrets.token_bytes(32), secrets.token_bytes(32)
     good = seal(key, CAMERA, 3, [b"a", b"b"])
     d = unseal(good, {CAMERA: key}.get)
     assert (d.camera, d.n, d.bodies) == (CAMERA, 3, [b"a", b"b"])
+
+    def signed(payload: bytes) -> bytes:
+        head = b"TSD2" + bytes([len(CAMERA)]) + CAMERA.encode() + payload
+        return head + hmac.new(key, head, hashlib.sha256).digest()[:16]
+
     cases = {
         "at most 1200": good + bytes(MAX_DATAGRAM_BYTES),
-        "no TSD1": b"XXXX" + good[4:],
-        "not msgpack": good[:4] + b"\xc1" + good[5:],
+        "no TSD2": b"XXXX" + good[4:],
+        "too short": good[: 5 + len(CAMERA)],
+        "is not msgpack": signed(b"\xc1"),
+        "not a map": signed(msgpack.packb([1, 2])),
+        "fields n, bodies": signed(msgpack.packb({"n": -1, "bodies": []})),
+        "not msgpack": signed(msgpack.packb({"n": 1, "bodies": [b"x"] * 5})),  # over 4
         "signature does not check": seal(other, CAMERA, 3, [b"a"]),
         "which has given no key": seal(key, OTHER, 3, [b"a"]),
-        "signature does not check ": good[:-1] + bytes([good[-1] ^ 1]),
     }
     for why, data in cases.items():
-        with pytest.raises(DatagramError, match=why.strip()):
+        with pytest.raises(DatagramError, match=why):
             unseal(data, {CAMERA: key}.get)
-    too_many = b"TSD1" + msgpack.packb({"camera": CAMERA, "n": 1, "bodies": [b"x"] * 5})
-    with pytest.raises(DatagramError, match="not msgpack"):
-        unseal(too_many + bytes(16), {CAMERA: key}.get)
+    flipped = good[:-1] + bytes([good[-1] ^ 1])
+    with pytest.raises(DatagramError, match="signature does not check"):
+        unseal(flipped, {CAMERA: key}.get)

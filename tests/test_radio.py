@@ -2,9 +2,10 @@
 a veth pair to the hub's namespace with netem's 100 +- 50 ms delay, 5 % loss and 2 Mbit/s):
 nothing it measures is lost, across a cut of the link too, and the hub's health of the
 camera shows the link's latency and loss; the camera's datagrams (docs/protocol.md) bring
-measurements first and show the radio's loss before the cut. The cut outlasts the links' heartbeat timeout, so
-the connection drops and the hub must ask the worker's spool (a cut inside the timeout is
-bridged by TCP alone, and tests nothing of the catch-up). The 30 s cut: bench/faults.py."""
+measurements first and show the radio's loss before the cut. The cut outlasts the links'
+heartbeat timeout, so the connection drops and the hub must ask the worker's spool (a cut
+inside the timeout is bridged by TCP alone, and tests nothing of the catch-up). The 30 s cut:
+bench/faults.py."""
 
 import os
 import sqlite3

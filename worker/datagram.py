@@ -1,5 +1,5 @@
 """The live measurements as UDP datagrams beside the ZeroMQ link, for a camera on a lossy radio
-link (site file: `datagrams = true`; docs/protocol.md, "Datagrams").
+link (site file: `datagrams = true`; docs/protocol.md, "dgram.CAMERA and dkey.CAMERA").
 
 Over TCP a lost segment holds every message after it until it is sent again: at 5 % loss that is
 a stall of a round trip or a retransmission timeout, 300-900 ms, several times a second. A
@@ -8,13 +8,15 @@ published on the link, newest first, as many as fit in MAX_DATAGRAM_BYTES: one l
 by the next. The link still carries every message, in order, and the spool still answers for
 what neither brought; the hub takes each seq from whichever comes first.
 
-A hub asks with `dgram.CAMERA` up the link (its UDP port); the worker sends to that port at the
-address the link's peer has, and answers with `dkey.CAMERA` down the link: this run's key (32
-random bytes), under which every datagram is signed (HMAC-SHA256, its first 16 bytes). The key
-travels only over the ZeroMQ link, so with CURVE only a hub that holds the site's hub key learns
-it, and a datagram that checks under it is this camera's, of this run. Datagrams are signed, not
-encrypted: what they carry is what the measurement messages carry, and where that must stay
-secret the link (CURVE) is the way, not datagrams.
+A hub asks with `dgram.CAMERA` up the link (its UDP port and a nonce of its run); the worker
+sends to that port at the address the link's peer has, and answers with `dkey.CAMERA` down the
+link: this run's key (32 random bytes). Every datagram to that hub is signed (HMAC-SHA256, its
+first 16 bytes) under HMAC-SHA256(run key, the hub's nonce). The nonce goes up the link to the
+worker alone, the run key down it to its subscribers: a datagram that checks is of that camera's
+worker, this run, for this hub. With CURVE only a hub holding the site's hub key hears either.
+The hub takes each datagram counter once (a window, as DTLS and IPsec keep): a datagram sent
+again is refused. Datagrams are signed, not encrypted: they carry what the measurement messages
+carry, and where that must stay secret the link (CURVE) is the way, not datagrams.
 """
 
 from __future__ import annotations
@@ -30,10 +32,12 @@ from dataclasses import dataclass
 
 import msgpack
 
-from worker.protocol import DKEY_BYTES, ProtocolError
+from worker.protocol import DGRAM_NONCE_BYTES, DKEY_BYTES, ProtocolError
 
-MAGIC = b"TSD1"
+MAGIC = b"TSD2"
 MAC_BYTES = 16
+MAX_CAMERA_BYTES = 64  # a site's camera id (db.site.id_problem keeps them shorter)
+NONCE_BYTES = DGRAM_NONCE_BYTES
 KEY_BYTES = DKEY_BYTES
 MAX_DATAGRAM_BYTES = 1200  # one IP packet on any link (IPv6's and QUIC's floor is 1280)
 MAX_BODIES = 4  # meas bodies in one datagram: the newest and up to three before it
@@ -46,11 +50,17 @@ class DatagramError(ProtocolError):
     pass
 
 
+def hub_key(run_key: bytes, nonce: bytes) -> bytes:
+    """The key a worker's datagrams to one hub are signed under."""
+    return hmac.new(run_key, nonce, hashlib.sha256).digest()
+
+
 def seal(key: bytes, camera: str, n: int, bodies: list[bytes]) -> bytes:
-    """One datagram: MAGIC, a msgpack map (camera, its datagram counter n, the bodies), and
-    the first MAC_BYTES of HMAC-SHA256 under key of all before it."""
-    packed = msgpack.packb({"camera": camera, "n": n, "bodies": bodies}, use_bin_type=True)
-    head = MAGIC + packed
+    """One datagram: MAGIC, the camera id (a length byte, ASCII), a msgpack map (its datagram
+    counter n, the bodies), and the first MAC_BYTES of HMAC-SHA256 under key of all before."""
+    name = camera.encode("ascii")
+    packed = msgpack.packb({"n": n, "bodies": bodies}, use_bin_type=True)
+    head = MAGIC + bytes([len(name)]) + name + packed
     return head + hmac.new(key, head, hashlib.sha256).digest()[:MAC_BYTES]
 
 
@@ -61,28 +71,45 @@ class Datagram:
     bodies: list[bytes]
 
 
+class UnkeyedError(DatagramError):
+    """A datagram of a camera whose key this hub does not hold (yet: a worker's datagrams may
+    come before its key does, at a start)."""
+
+    def __init__(self, camera: str):
+        super().__init__(f"datagram of camera {camera!r}, which has given no key")
+        self.camera = camera
+
+
 def unseal(data: bytes, key_of) -> Datagram:
-    """A datagram checked: its size, its map, and its signature under key_of(camera) (None: a
-    camera that has given this hub no key). Raises DatagramError with one line."""
+    """A datagram checked: its size and header, its signature under key_of(camera) (None: a
+    camera that has given this hub no key: UnkeyedError), then its map: nothing of it is parsed
+    before its signature checks. Raises DatagramError with one line."""
     if len(data) > MAX_DATAGRAM_BYTES:
         raise DatagramError(f"datagram of {len(data)} bytes (at most {MAX_DATAGRAM_BYTES})")
-    if len(data) < len(MAGIC) + MAC_BYTES + 1 or not data.startswith(MAGIC):
-        raise DatagramError("not a topside datagram (no TSD1 at its start)")
-    head, mac = data[:-MAC_BYTES], data[-MAC_BYTES:]
+    start = len(MAGIC) + 1
+    size = data[len(MAGIC)] if len(data) > len(MAGIC) else 0
+    if not data.startswith(MAGIC) or not 0 < size <= MAX_CAMERA_BYTES:
+        raise DatagramError(f"not a topside datagram (no {MAGIC.decode()} and camera at its start)")
+    if len(data) < start + size + 1 + MAC_BYTES:
+        raise DatagramError(f"datagram of {len(data)} bytes: too short")
     try:
-        body = msgpack.unpackb(
-            head[len(MAGIC) :], raw=False, strict_map_key=True, max_array_len=MAX_BODIES
-        )
-    except Exception as exc:  # msgpack raises several types for malformed input
-        raise DatagramError(f"datagram is not msgpack ({type(exc).__name__})") from None
-    camera = body.get("camera") if isinstance(body, dict) else None
-    if not isinstance(camera, str) or len(camera) > 64:
-        raise DatagramError("datagram names no camera")
+        camera = data[start : start + size].decode("ascii")
+    except UnicodeDecodeError:
+        raise DatagramError("datagram's camera is not ASCII") from None
     key = key_of(camera)
     if key is None:
-        raise DatagramError(f"datagram of camera {camera[:40]!r}, which has given no key")
+        raise UnkeyedError(camera)
+    head, mac = data[:-MAC_BYTES], data[-MAC_BYTES:]
     if not hmac.compare_digest(hmac.new(key, head, hashlib.sha256).digest()[:MAC_BYTES], mac):
-        raise DatagramError(f"datagram of camera {camera[:40]!r}: signature does not check")
+        raise DatagramError(f"datagram of camera {camera!r}: signature does not check")
+    try:
+        body = msgpack.unpackb(
+            head[start + size :], raw=False, strict_map_key=True, max_array_len=MAX_BODIES
+        )
+    except Exception:  # msgpack raises several types for malformed input
+        raise DatagramError(f"datagram of camera {camera!r} is not msgpack") from None
+    if not isinstance(body, dict):
+        raise DatagramError(f"datagram of camera {camera!r}: not a map")
     n, bodies = body.get("n"), body.get("bodies")
     if type(n) is not int or n < 0 or not isinstance(bodies, list):
         raise DatagramError(f"datagram of camera {camera[:40]!r}: fields n, bodies")
@@ -97,17 +124,20 @@ class DatagramSender:
     def __init__(self, camera: str):
         self.camera = camera
         self.key = secrets.token_bytes(KEY_BYTES)
-        self.hubs: dict[tuple[str, int], float] = {}  # (address, port) -> when last asked
+        # (address, port) -> (when last asked, the key of that hub's nonce)
+        self.hubs: dict[tuple[str, int], tuple[float, bytes]] = {}
         self.recent: deque[bytes] = deque(maxlen=MAX_BODIES)
         self.n = 0
         self.sent = self.errors = 0
         self._sockets: dict[int, socket.socket] = {}
 
-    def asked(self, address: str, port: object, now: float) -> str | None:
+    def asked(self, address: str, port: object, nonce: object, now: float) -> str | None:
         """A hub's ask, from a link whose peer is at `address`: None when taken, else why
-        not (one line)."""
+        not (one line). A hub already taken is never pushed out by new ones."""
         if type(port) is not int or not 0 < port < 65536:
             return f"a datagram port of {str(port)[:20]!r}"
+        if not isinstance(nonce, bytes) or len(nonce) != NONCE_BYTES:
+            return f"a nonce that is not {NONCE_BYTES} bytes"
         try:
             ip = ipaddress.ip_address(address or "127.0.0.1")  # ipc://: the hub is this box
         except ValueError:
@@ -116,11 +146,11 @@ class DatagramSender:
         self._forget(now)
         if hub not in self.hubs and len(self.hubs) >= MAX_HUBS:
             return f"{MAX_HUBS} hubs already take datagrams; {hub[0]} port {port} refused"
-        self.hubs[hub] = now
+        self.hubs[hub] = (now, hub_key(self.key, nonce))
         return None
 
     def _forget(self, now: float) -> None:
-        for hub, t in list(self.hubs.items()):
+        for hub, (t, _) in list(self.hubs.items()):
             if now - t > HUB_FORGET_S:
                 del self.hubs[hub]
 
@@ -138,12 +168,15 @@ class DatagramSender:
             bodies.append(b)
         if not bodies:
             return  # a body too large for one: the link alone carries it
-        datagrams = [seal(self.key, self.camera, self.n, bodies)]
-        datagrams.append(seal(self.key, self.camera, self.n + 1, bodies[:1]))  # at once, again
+        n = self.n
         self.n += 2
-        for address, port in self.hubs:
+        for (address, port), (_, key) in self.hubs.items():
             family = socket.AF_INET6 if ":" in address else socket.AF_INET
-            for data in datagrams:
+            # the bodies, and at once the newest alone again: two chances of the same moment
+            for data in (
+                seal(key, self.camera, n, bodies),
+                seal(key, self.camera, n + 1, bodies[:1]),
+            ):
                 try:
                     self._socket(family).sendto(data, (address, port))
                     self.sent += 1

@@ -142,6 +142,8 @@ def decode(frames: list[bytes]) -> Message:
             _replay(body, f"{kind}.{name}")
         elif kind == "dgram" and not 0 < body["port"] < 65536:
             raise ProtocolError(f"{kind}.{name}: field port is {body['port']} (1 to 65535)")
+        elif kind == "dgram" and len(body["nonce"]) != DGRAM_NONCE_BYTES:
+            raise ProtocolError(f"{kind}.{name}: field nonce of {len(body['nonce'])} bytes, not 16")
         elif kind == "dkey" and len(body["key"]) != DKEY_BYTES:
             raise ProtocolError(f"{kind}.{name}: field key of {len(body['key'])} bytes, not 32")
     return Message(kind, name, body)
@@ -170,9 +172,10 @@ SNAP_SCHEMA = {
 }
 RESEND_SCHEMA = {"camera": str, "from_seq": int, "to_seq": int}
 REPLAY_SCHEMA = {"camera": str, "from_seq": int, "next_seq": int, "bodies": list}
-DGRAM_SCHEMA = {"camera": str, "port": int}
-DKEY_SCHEMA = {"camera": str, "key": bytes}
+DGRAM_SCHEMA = {"camera": str, "port": int, "nonce": bytes}
+DKEY_SCHEMA = {"camera": str, "key": bytes, "pid": int, "started_s": NUMBER}
 DKEY_BYTES = 32
+DGRAM_NONCE_BYTES = 16
 SCHEMAS = {
     "meas": MEAS_SCHEMA,
     "health": HEALTH_SCHEMA,

@@ -504,11 +504,13 @@ class Worker:
                 peer = first.get("Peer-Address")
             except zmq.ZMQError:
                 peer = ""
-            why = self.datagrams.asked(peer, msg.body["port"], time.monotonic())
+            why = self.datagrams.asked(peer, msg.body["port"], msg.body["nonce"], time.monotonic())
             if why is not None:
                 self.health.record_error(f"datagrams: {why}")
                 return
-            self._send(sock, encode("dkey", cam, {"camera": cam, "key": self.datagrams.key}))
+            key = {"camera": cam, "key": self.datagrams.key, "pid": self.health.pid,
+                   "started_s": self.health.started_s}  # fmt: skip
+            self._send(sock, encode("dkey", cam, key))
 
     def _send(self, sock: zmq.Socket, frames: list[bytes]) -> None:
         # zmq.Again: no peer can take it now; a subscriber that is behind loses messages

@@ -23,8 +23,8 @@ MAX_PX = 10_000.0  # a marker side, px: positive and within any sensor
 MAX_REPROJ_PX = 1000.0
 PAIR_SMOOTH_S = 0.5  # a pair's marker size and sigma for the rules: medians over this long
 PAIR_SMOOTH_N = 64  # ... of at most this many measurements
-TAKEN = 4096  # a datagram camera's newest measurements, by (seq, capture time): taken once
-FILL_SEQS = 512  # a seq this far behind the newest, never taken, fills in (one way lost it)
+TAKEN = 4096  # a datagram camera's newest measurements (seq, capture time): each taken once
+FILL_S = 10.0  # one captured this long before the newest, never taken, fills in (one way lost it)
 
 
 @dataclass
@@ -54,20 +54,20 @@ class CameraView:
     # Its measurements come two ways (the link and datagrams): each is taken once, the first
     # to come; one the faster way lost may come after newer ones ("filled").
     datagrams: bool = False
-    taken: OrderedDict = field(default_factory=OrderedDict)  # (seq, t_s) -> when first came
+    taken: OrderedDict = field(default_factory=OrderedDict)  # seq -> (t_s, way, when it came)
     _pair_recent: dict[str, deque] = field(default_factory=dict)  # pair -> (hub s, px, sigma)
 
-    def accept(self, kind: str, seq: int, t_s: float, now: float) -> str:
+    def accept(self, kind: str, seq: int, t_s: float, now: float, fill: bool = False) -> str:
         """Whether a message's seq is to be taken: "new" (gaps counted), "restarted" (its
         worker started again: a seq back near the start, a time past every one before, and
         not again within RESTART_MIN_S), or "stale" (a replay, a repeat, a seq going back:
-        dropped, counted in `stale`); for a camera sending datagrams, "filled" (a measurement
-        behind the newest, which the caller has made sure was not taken before: one way lost
-        it, the other brought it). The one check of seqs (a catch-up calls it too)."""
+        dropped, counted in `stale`); with fill (a camera sending datagrams, a measurement the
+        caller has made sure was not taken before), "filled": one behind the newest by at most
+        FILL_S of capture time, which one way lost and the other brought."""
         last = self.last_seq.get(kind)
         newest = self.newest_t_s.get(kind, -math.inf)
         if last is not None and seq <= last:
-            if self.datagrams and kind == "meas" and last - seq < FILL_SEQS and t_s <= newest:
+            if fill and kind == "meas" and newest - FILL_S <= t_s <= newest:
                 self.lost_messages = max(0, self.lost_messages - 1)  # counted as a gap before
                 return "filled"
             again_s = now - self.restarts_s.get(kind, -math.inf)
@@ -83,11 +83,17 @@ class CameraView:
         self.newest_t_s[kind] = max(newest, t_s)
         return "restarted" if self.sequence(kind, seq, now) else "new"
 
-    def take(self, key: tuple[int, float], now: float) -> None:
-        """A measurement (seq, capture time) taken, from whichever way brought it first."""
-        self.taken[key] = now
+    def take(self, seq: int, t_s: float, way: str, now: float) -> None:
+        """A measurement taken, from whichever way ("link", "datagram") brought it first."""
+        self.taken.pop(seq, None)
+        self.taken[seq] = (t_s, way, now)
         if len(self.taken) > TAKEN:
             self.taken.popitem(last=False)
+
+    def taken_by(self, seq: int, t_s: float) -> tuple[str, float] | None:
+        """The way that brought this measurement first and when, or None if none has."""
+        got = self.taken.get(seq)
+        return (got[1], got[2]) if got is not None and got[0] == t_s else None
 
     def sequence(self, kind: str, seq: int, now: float) -> bool:
         """A message's seq: counts the ones missed; True when it went back (the worker

@@ -71,6 +71,7 @@ class CameraLink:
     """One camera's seqs as the hub saw them live, what it still misses, and the figures."""
 
     frontier: int | None = None  # the newest seq seen live (at start: the store's newest)
+    frontier_t_s: float = float("-inf")  # its capture time (unknown at start)
     missing: Ranges = field(default_factory=Ranges)
     asked: tuple[int, int, float] | None = None  # the request in flight: from, to, sent at
     received_live: int = 0
@@ -108,10 +109,18 @@ class CatchUp:
     happened in the session's events."""
 
     def __init__(
-        self, cameras, record, send, event, frontiers: dict[str, int] | None = None, check=None
+        self,
+        cameras,
+        record,
+        send,
+        event,
+        frontiers: dict[str, int] | None = None,
+        check=None,
+        taken=None,
     ):
         self.links = {c: CameraLink() for c in cameras}
         self.check = check  # a measurement's body -> why it cannot be true, or None
+        self.taken = taken  # camera -> the seqs of its worker's run taken live another way
         for c, seq in (frontiers or {}).items():
             if c in self.links:
                 self.links[c].frontier = seq
@@ -125,7 +134,7 @@ class CatchUp:
         c = self.links[camera]
         c.received_live += 1
         c.latencies_ms.append((received_s - t_s) * 1000.0)
-        last, c.frontier = c.frontier, seq
+        last, c.frontier, c.frontier_t_s = c.frontier, seq, t_s
         if last is None or seq == last + 1:
             return
         if seq <= last:  # restarted: the old run's seqs are not in the new worker's spool
@@ -137,8 +146,32 @@ class CatchUp:
         if seq > first:
             self._gap(camera, c, first, seq - 1, received_s)
 
+    def in_order(self, camera: str, seq: int, t_s: float) -> bool:
+        """Whether a live message is the link's next (past the frontier, or of a worker
+        started again: a capture time past the frontier's), not a repeat of one before."""
+        c = self.links[camera]
+        return c.frontier is None or seq > c.frontier or t_s > c.frontier_t_s
+
+    def brought(self, camera: str, seq: int) -> None:
+        """A seq the link had not brought came another way (a datagram): not missing."""
+        c = self.links.get(camera)
+        if c is not None and c.missing.discard(seq, seq):
+            c.lost_live -= 1
+
     def _gap(self, camera: str, c: CameraLink, a: int, b: int, now: float) -> None:
-        c.lost_live += b - a + 1
+        # seqs another way (datagrams) brought are not missing: at most TAKEN of them to look at
+        came = sorted(s for s in self.taken(camera) if a <= s <= b) if self.taken else []
+        spans, lo = [], a
+        for s in came:
+            if s > lo:
+                spans.append((lo, s - 1))
+            lo = s + 1
+        if lo <= b:
+            spans.append((lo, b))
+        if not spans:
+            return
+        a, b = spans[0][0], spans[-1][1]
+        c.lost_live += sum(hi - lo + 1 for lo, hi in spans)
         if c.since_s is None:
             c.since_s = now
             c.recovered_now = 0
@@ -147,7 +180,8 @@ class CatchUp:
                 f"camera {camera}: seqs {a}..{b} not received live: asking its worker",
                 {"from_seq": a, "to_seq": b},
             )  # fmt: skip
-        c.missing.add(a, b)
+        for lo, hi in spans:
+            c.missing.add(lo, hi)
 
     def tick(self, now: float) -> None:
         """A request for each camera missing seqs with none in flight (or one unanswered for
@@ -221,7 +255,7 @@ def stored_frontiers(db, session_id: int, cameras) -> dict[str, int]:
     for camera in cameras:
         row = db.execute(
             "select seq from pair_measurements where session_id = ? and camera = ? and late = 0 "
-            "order by rowid desc limit 1",
+            "order by t_s desc limit 1",
             [session_id, camera],
         ).fetchone()
         if row is not None and row[0] is not None:

@@ -185,7 +185,8 @@ class Hub:
         self.tracker = ConeTracker(site)
         self.setdown = SetDown(site)
         self.epochs = EpochBuffer(window_s, latency_s)
-        self.cameras = {c.id: CameraView(datagrams=c.datagrams) for c in site.cameras}
+        lanes = self.dgram.lanes if self.dgram is not None else {}
+        self.cameras = {c.id: CameraView(datagrams=c.id in lanes) for c in site.cameras}
         self.catchup = CatchUp(
             self.cameras,
             lambda m, seq, received_s: self.recorder.pair(m, seq, received_s, late=True),
@@ -193,6 +194,7 @@ class Hub:
             self.recorder.event,
             stored_frontiers(self.db, self.session_id, self.cameras) if self.resumed else None,
             check=lambda body: implausible(body, self.cone_of),
+            taken=lambda camera: self.cameras[camera].taken.keys(),
         )
         self.stats = HubStats()
         self._last_session_s = 0.0
@@ -533,7 +535,7 @@ class Hub:
     ) -> None:
         """One worker's message, from a link that speaks for camera `source` (None: any), or
         from a datagram signed by that camera's worker (only `meas`)."""
-        self.stats.received += 1
+        self.stats.received += 0 if datagram else 1  # the link's messages (datagrams: lanes)
         try:
             msg = protocol.decode(frames)
         except ProtocolError as exc:
@@ -577,23 +579,29 @@ class Hub:
             self.catchup.replayed(msg, received_s)  # recorded late: not tracked, no alarm
             return
         if msg.kind == "dkey":
-            if self.dgram is not None and self.dgram.keyed(msg.name, body["key"]):
+            run = (body["pid"], body["started_s"])
+            if self.dgram is not None and self.dgram.keyed(msg.name, body["key"], run):
                 self._say(
                     received_s, "datagrams", msg.name,
-                    f"camera {msg.name}: its worker sends datagrams (a new run's key)",
+                    f"camera {msg.name}: its worker's datagrams taken (the key of its run)",
                 )  # fmt: skip
             return
         seq = body["seq"]
-        if msg.kind == "meas" and self.dgram is not None and msg.name in self.dgram.lanes:
-            first_s = view.taken.get((seq, body["t_s"]))
-            if first_s is not None:  # brought first by the other way: the link or a datagram
-                if not datagram:  # the link's seqs are the catch-up's to follow, in order
-                    self.catchup.live(msg.name, seq, body["t_s"], first_s)
+        t_s = float(body["t_s"])
+        two_ways = msg.kind == "meas" and view.datagrams  # the link and datagrams
+        way = "datagram" if datagram else "link"
+        first = view.taken_by(seq, t_s) if two_ways else None
+        if first is not None and (datagram or first[0] != way):
+            if datagram:  # the link brought it, or a datagram did: each is in two or more
                 return
-            view.take((seq, body["t_s"]), received_s)
-            if datagram:
-                self.dgram.lanes[msg.name].first += 1
-        verdict = view.accept(msg.kind, seq, float(body["t_s"]), received_s)
+            if self.catchup.in_order(msg.name, seq, t_s):  # the link's next: followed
+                self.catchup.live(msg.name, seq, t_s, first[1])
+                return
+            # a repeat on the link of one a datagram brought: as any repeat, stale
+        verdict = view.accept(msg.kind, seq, t_s, received_s, fill=two_ways and first is None)
+        if first is not None and verdict != "stale":  # the same way brought it again
+            view.stale += 1
+            verdict = "stale"
         if verdict == "stale":
             self._say(
                 received_s, "stale", msg.name,
@@ -605,7 +613,14 @@ class Hub:
         if verdict == "restarted":
             self._say(received_s, "worker", msg.name, "worker restarted")
             log.info("camera %s: its worker restarted", msg.name)
-        if view.lost:
+            if two_ways:
+                view.taken.clear()  # the old run's seqs are not the new one's
+        if two_ways:
+            view.take(seq, t_s, way, received_s)
+            if datagram:
+                self.dgram.lanes[msg.name].first += 1
+                self.catchup.brought(msg.name, seq)
+        if view.lost and not datagram:  # back when its link speaks, not by datagrams alone
             view.lost = False
             self._say(received_s, "camera", msg.name, f"camera {msg.name} is back")
             log.info("camera %s is back", msg.name)
@@ -646,6 +661,8 @@ class Hub:
                 else:
                     self.epochs.add(m, seq, received_s)
         elif msg.kind == "health":
+            if self.dgram is not None:  # a new worker run: its old key is no longer its own
+                self.dgram.run(msg.name, (body.get("pid"), body.get("started_s")))
             change = stream_change(msg.name, view.heartbeat(body, received_s), body)
             if change is not None:
                 self._say(received_s, "camera", msg.name, *change)
