@@ -73,6 +73,7 @@ from bench.pipeline import TOPSIDE, log  # noqa: E402
 from console.cli.demo import Processes, free_port, write_live_site  # noqa: E402
 from db.sitefile import parse_site, site_to_toml  # noqa: E402
 from worker import protocol  # noqa: E402
+from worker.security import make_keys  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
 TABLES = ("pair_measurements", "cone_offsets", "health_samples", "events", "alarm_log")
@@ -311,7 +312,8 @@ def _tun_in(ns: str, name: str) -> int:
 class RadioSession:
     """A hub (in the link's hub namespace, publishing on ipc:// so this process can listen)
     and one worker (drone-a, in the worker namespace, publishing on its end of the link),
-    recording into `folder`/store.sqlite; a subscriber here times capture to fused cone."""
+    recording into `folder`/store.sqlite, both with CURVE keys (`folder`/keys); a subscriber
+    here times capture to fused cone."""
 
     CAMERA = "drone-a"
 
@@ -341,6 +343,8 @@ class RadioSession:
         )  # fmt: skip
         path.write_text(site_to_toml(dataclasses.replace(site, cameras=cams)))
         self.site_path = path
+        self.keys = folder / "keys"  # CURVE: a drone's radio link needs it, and datagrams do
+        make_keys(self.keys, [self.CAMERA])
         self.publish = f"ipc://{folder}/hub.pub"
         self.procs: dict[str, subprocess.Popen] = {}
         self.cone_latency_ms: list[float] = []
@@ -358,11 +362,12 @@ class RadioSession:
 
     def start_hub(self) -> None:
         args = ["hub", "--site", str(self.site_path), "--db", str(self.store)]
+        args += ["--keys", str(self.keys)]
         self._start("hub", self.link.hub_ns, [*args, "--publish", self.publish])
 
     def start_worker(self) -> None:
         args = ["worker", "--camera", self.CAMERA, "--site", str(self.site_path)]
-        self._start("worker", self.link.worker_ns, args)
+        self._start("worker", self.link.worker_ns, [*args, "--keys", str(self.keys)])
 
     def kill(self, role: str) -> None:
         self.procs[role].kill()

@@ -23,8 +23,16 @@ from tests.test_hostile_hub import CAMERA, OTHER, PAIRS, Hub, Worker
 from tests.test_live import TOPSIDE, stop
 from worker import protocol
 from worker.datagram import MAX_DATAGRAM_BYTES, DatagramError, hub_key, seal, unseal
+from worker.security import make_keys, secure_worker
 
 GOOD_DX_M, FORGED_DX_M = 0.02, 0.7
+
+
+@pytest.fixture
+def keys(tmp_path):
+    """CURVE keys of the hub and drone-d2: datagrams are only with them."""
+    make_keys(tmp_path / "keys", [CAMERA, OTHER])
+    return tmp_path / "keys"
 
 
 @pytest.fixture
@@ -42,11 +50,12 @@ class DatagramWorker(Worker):
     """A worker by hand: an XPUB on drone-d2's endpoint (it hears the hub's requests), a run
     key of its own, and a UDP socket for datagrams to the port and nonce the hub asks with."""
 
-    def __init__(self, site):
+    def __init__(self, site, keys):
         self.camera = CAMERA
         self.ctx = zmq.Context()
         self.pub = self.ctx.socket(zmq.XPUB)
         self.pub.setsockopt(zmq.LINGER, 0)
+        secure_worker(self.pub, keys, CAMERA)
         self.pub.bind(camera_endpoint(site, site.camera(CAMERA)))
         self.seq = {"meas": 0, "health": 0}
         self.key = secrets.token_bytes(32)
@@ -117,7 +126,7 @@ def session_body(hub: Hub, test, timeout_s: float = 20.0) -> dict | None:
     return None
 
 
-def test_each_measurement_is_recorded_once_whichever_way_brings_it_first(site, tmp_path):
+def test_each_measurement_is_recorded_once_whichever_way_brings_it_first(site, keys, tmp_path):
     """Seqs 0-4 by the link only; 5-9 by a datagram and then the link; 10-14 the other way
     round; 16 by a datagram before 15; 17-21 by datagrams alone while the link skips them (a
     link that dropped), 19 lost both ways. Then seq 6 again in a datagram with another offset,
@@ -125,8 +134,8 @@ def test_each_measurement_is_recorded_once_whichever_way_brings_it_first(site, t
     seq 7 again on the link. Each of 0-23 but 19 is recorded once with its true offset, none
     late; only 19 is asked of the worker's spool; the repeats are refused as such, the forged
     as security events, and nothing but 19 is counted lost; no restart."""
-    hub = Hub(site, tmp_path)
-    worker = DatagramWorker(site)
+    hub = Hub(site, tmp_path, "--keys", str(keys))
+    worker = DatagramWorker(site, keys)
     try:
         worker.until_heard(hub)
         worker.asked()
@@ -160,18 +169,23 @@ def test_each_measurement_is_recorded_once_whichever_way_brings_it_first(site, t
         worker.datagram(worker.frames(6, dx_m=FORGED_DX_M)[1])  # seq 6 again, another value
         worker.again(twice)  # the same datagram again
         forged = worker.frames(24, dx_m=FORGED_DX_M)[1]
-        worker.datagram(forged, key=secrets.token_bytes(32))  # not under the camera's key
+        for _ in range(20):  # not under the camera's key: told of at the 20th in a row
+            worker.datagram(forged, key=secrets.token_bytes(32))
         worker.datagram(worker.frames(24, camera=OTHER)[1], camera=OTHER)  # stern-a: no key
         worker.send(f[7])  # a repeat on the link of one a datagram brought first
         body = session_body(
             hub,
             lambda b: (
                 b["links"][CAMERA].get("datagrams_replayed") == 1
-                and b["datagrams_refused"] >= 2
+                and b["datagrams_refused"] >= 21
                 and b["stale_messages"][CAMERA] >= 1
             ),
         )
-        assert body is not None, "no session message counted the repeats and the refusals"
+        last = session_body(hub, lambda b: True)
+        assert body is not None, (
+            "no session message counted the repeats and the refusals: "
+            f"{last and (last['links'][CAMERA], last['datagrams_refused'], last['stale_messages'])}"
+        )
         worker.heard(0.5)
     finally:
         worker.close()
@@ -195,18 +209,18 @@ def test_each_measurement_is_recorded_once_whichever_way_brings_it_first(site, t
     assert body["stale_messages"][CAMERA] == 1  # seq 7 again on the link (datagrams repeat)
     assert not list(db.execute("select text from events where kind = 'worker'"))
     said = [t for (t,) in db.execute("select text from events where kind = 'security'")]
-    assert any("signature does not check" in t for t in said), said
+    assert any("signature does not check (20 in a row)" in t for t in said), said
     assert any(f"camera '{OTHER}', which has given no key" in t for t in said), said
 
 
-def test_a_real_worker_sends_datagrams_and_a_restarted_one_under_a_new_key(site, tmp_path):
+def test_a_real_worker_sends_datagrams_and_a_restarted_one_under_a_new_key(site, keys, tmp_path):
     """`topside worker` and `topside hub`: the hub takes the worker's key, measurements come
     first by datagram too, none is recorded twice and none is missing; the worker's health
     says it sends to one hub. Started again, the worker sends under a new key, which the hub
     takes; nothing is refused."""
     store = tmp_path / "store.sqlite"
-    hub = Hub(site, tmp_path)
-    cmd = [*TOPSIDE, "worker", "--camera", CAMERA, "--site", str(site.path)]
+    hub = Hub(site, tmp_path, "--keys", str(keys))
+    cmd = [*TOPSIDE, "worker", "--camera", CAMERA, "--site", str(site.path), "--keys", str(keys)]
     worker = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
     keyed = "select count(*) from events where kind = 'datagrams'"
     try:
@@ -239,6 +253,58 @@ def test_a_real_worker_sends_datagrams_and_a_restarted_one_under_a_new_key(site,
     )]  # fmt: skip
     assert any(b.get("datagram_hubs") == 1 and b.get("datagrams_sent", 0) > 0 for b in beats)
     assert store.exists()
+
+
+def test_without_keys_the_hub_asks_for_no_datagrams_and_says_why(site, tmp_path):
+    """A plain hub (no --keys): the key and the nonce would cross a link anyone on the box
+    can read, so datagrams are off; an event says so and the links carry everything."""
+    hub = Hub(site, tmp_path)
+    try:
+        said = "select count(*) from events where kind = 'datagrams' and text like ?"
+        assert hub.wait(said, 1, "%need CURVE keys%") == 1
+        body = session_body(hub, lambda b: True)
+        assert body is not None and body["datagrams"] is None
+    finally:
+        assert hub.close() == 0
+
+
+def test_a_worker_started_again_during_a_long_silence_is_taken_at_its_first_heartbeat(
+    site, tmp_path
+):
+    """A worker at seq 1500 goes silent (a radio cut) and is started again; it is back at seq
+    1200 of its new run, past the 1000 a restart is judged by. Its new run's heartbeat (a
+    later started_s) says so: the new run's measurements are recorded, not stale. A replay of
+    the old run's heartbeat says nothing, and the old run's measurement after it is stale
+    although its seq is past the new run's."""
+    hub = Hub(site, tmp_path)
+    worker = Worker(site, OTHER)
+    try:
+        first_run = time.time() - 600.0
+        worker.seq["health"] = 0
+        deadline = time.monotonic() + 40
+        while hub.heard(f"health.{OTHER}".encode(), 0.5) is None:
+            worker.beat(started_s=first_run, pid=1)
+            assert time.monotonic() < deadline, "the hub never heard the worker"
+        old = worker.meas(seq=1500)
+        assert hub.wait(PAIRS, 1, OTHER) == 1
+        worker.seq["health"] = 900  # the new run's heartbeats, past RESTART_SEQ too
+        worker.beat(started_s=time.time(), pid=2)
+        for seq in range(1200, 1205):
+            worker.meas(seq=seq)
+        assert hub.wait(PAIRS, 6, OTHER) == 6, "the new run's measurements were not recorded"
+        worker.beat(started_s=first_run, pid=1)  # the old run's heartbeat again
+        worker.send(old)
+        worker.meas(seq=1205)
+        assert hub.wait(PAIRS, 7, OTHER) == 7
+        body = session_body(hub, lambda b: b["stale_messages"][OTHER] >= 1)
+        assert body is not None, "the old run's measurement was not stale"
+    finally:
+        worker.close()
+    assert hub.close() == 0
+    seqs = [r[0] for r in hub.db().execute(
+        "select seq from pair_measurements where camera = ? order by rowid", [OTHER]
+    )]  # fmt: skip
+    assert seqs == [1500, 1200, 1201, 1202, 1203, 1204, 1205]
 
 
 @settings(max_examples=300, deadline=None)

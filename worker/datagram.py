@@ -80,6 +80,14 @@ class UnkeyedError(DatagramError):
         self.camera = camera
 
 
+class SignatureError(DatagramError):
+    """A datagram of a camera whose key this hub holds that does not check under it."""
+
+    def __init__(self, camera: str):
+        super().__init__(f"datagram of camera {camera!r}: signature does not check")
+        self.camera = camera
+
+
 def unseal(data: bytes, key_of) -> Datagram:
     """A datagram checked: its size and header, its signature under key_of(camera) (None: a
     camera that has given this hub no key: UnkeyedError), then its map: nothing of it is parsed
@@ -101,7 +109,7 @@ def unseal(data: bytes, key_of) -> Datagram:
         raise UnkeyedError(camera)
     head, mac = data[:-MAC_BYTES], data[-MAC_BYTES:]
     if not hmac.compare_digest(hmac.new(key, head, hashlib.sha256).digest()[:MAC_BYTES], mac):
-        raise DatagramError(f"datagram of camera {camera!r}: signature does not check")
+        raise SignatureError(camera)
     try:
         body = msgpack.unpackb(
             head[start + size :], raw=False, strict_map_key=True, max_array_len=MAX_BODIES

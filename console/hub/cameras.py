@@ -55,6 +55,9 @@ class CameraView:
     # to come; one the faster way lost may come after newer ones ("filled").
     datagrams: bool = False
     taken: OrderedDict = field(default_factory=OrderedDict)  # seq -> (t_s, way, when it came)
+    run_started_s: float | None = None  # its worker run's start, as its heartbeats say
+    fresh_run: bool = False  # a heartbeat of a later run came: its next meas starts anew
+    run_first_t_s: float = -math.inf  # capture time of the first meas of its worker run
     _pair_recent: dict[str, deque] = field(default_factory=dict)  # pair -> (hub s, px, sigma)
 
     def accept(self, kind: str, seq: int, t_s: float, now: float, fill: bool = False) -> str:
@@ -64,8 +67,16 @@ class CameraView:
         dropped, counted in `stale`); with fill (a camera sending datagrams, a measurement the
         caller has made sure was not taken before), "filled": one behind the newest by at most
         FILL_S of capture time, which one way lost and the other brought."""
+        if kind == "meas" and self.fresh_run:  # whatever its seq: a later run's first
+            self.fresh_run = False
+            self.last_seq[kind], self.newest_t_s[kind] = seq, t_s
+            self.run_first_t_s = t_s
+            return "restarted"
         last = self.last_seq.get(kind)
         newest = self.newest_t_s.get(kind, -math.inf)
+        if kind == "meas" and t_s < self.run_first_t_s:  # of a run before this one: a replay
+            self.stale += 1
+            return "stale"
         if last is not None and seq <= last:
             if fill and kind == "meas" and newest - FILL_S <= t_s <= newest:
                 self.lost_messages = max(0, self.lost_messages - 1)  # counted as a gap before
@@ -79,9 +90,32 @@ class CameraView:
             self.skews.clear()
             self.last_seq[kind] = seq
             self.newest_t_s[kind] = t_s
+            if kind == "meas":
+                self.run_first_t_s = t_s
             return "restarted"
         self.newest_t_s[kind] = max(newest, t_s)
         return "restarted" if self.sequence(kind, seq, now) else "new"
+
+    def new_run(self, body: dict, now: float) -> bool:
+        """A heartbeat's worker run: True when it started later than the run known (its
+        worker started again, however long ago and whatever its seqs have reached: the next
+        messages of every kind start anew). An earlier run's heartbeat (a replay) is not."""
+        started = body.get("started_s")
+        if not isinstance(started, int | float) or isinstance(started, bool):
+            return False
+        known, self.run_started_s = self.run_started_s, max(started, self.run_started_s or started)
+        if known is None or started <= known:
+            return False
+        seen = self.restarted_s is not None and self.restarted_s > (self.last_heartbeat_s or 0)
+        if seen:  # its measurements said so already, since the old run's last heartbeat
+            return False
+        self.last_seq.clear()
+        self.newest_t_s.clear()
+        self.restarted_s = now
+        self.skews.clear()
+        self.taken.clear()
+        self.fresh_run = True
+        return True
 
     def take(self, seq: int, t_s: float, way: str, now: float) -> None:
         """A measurement taken, from whichever way ("link", "datagram") brought it first."""

@@ -117,10 +117,12 @@ class CatchUp:
         frontiers: dict[str, int] | None = None,
         check=None,
         taken=None,
+        took=None,
     ):
         self.links = {c: CameraLink() for c in cameras}
         self.check = check  # a measurement's body -> why it cannot be true, or None
         self.taken = taken  # camera -> the seqs of its worker's run taken live another way
+        self.took = took  # (camera, seq, t_s): one recorded late, taken now
         for c, seq in (frontiers or {}).items():
             if c in self.links:
                 self.links[c].frontier = seq
@@ -128,16 +130,18 @@ class CatchUp:
         self.send = send
         self.event = event
 
-    def live(self, camera: str, seq: int, t_s: float, received_s: float) -> None:
+    def live(
+        self, camera: str, seq: int, t_s: float, received_s: float, restarted: bool = False
+    ) -> None:
         """A live meas message: a seq past the next one is a gap to ask for; one that goes
         back is a worker started again (its seqs from 0), whose first ones may be missed."""
         c = self.links[camera]
         c.received_live += 1
         c.latencies_ms.append((received_s - t_s) * 1000.0)
         last, c.frontier, c.frontier_t_s = c.frontier, seq, t_s
-        if last is None or seq == last + 1:
+        if last is None or (seq == last + 1 and not restarted):
             return
-        if seq <= last:  # restarted: the old run's seqs are not in the new worker's spool
+        if restarted or seq <= last:  # the old run's seqs are not in the new worker's spool
             c.gone += c.missing.clear()
             c.asked = None
             first = 0
@@ -210,6 +214,8 @@ class CatchUp:
             if self.check is not None and self.check(m.body) is not None:
                 continue  # held to the live path's physical ranges
             c.missing.discard(seq, seq)
+            if self.took is not None:
+                self.took(msg.name, seq, float(m.body["t_s"]))
             for pm in protocol.measurements(m):
                 self.record(pm, seq, received_s)
             c.recovered += 1

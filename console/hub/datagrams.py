@@ -18,6 +18,7 @@ from worker.datagram import (
     NONCE_BYTES,
     Datagram,
     DatagramError,
+    SignatureError,
     UnkeyedError,
     hub_key,
     unseal,
@@ -44,6 +45,7 @@ class Lane:
     first: int = 0  # measurements taken from a datagram before the link brought them
     replayed: int = 0  # datagrams that checked but whose counter was taken before or too old
     early: int = 0  # datagrams that came before the camera's key (a start, a new run)
+    unsigned: int = 0  # datagrams in a row that did not check under its key
     newest_n: int | None = None
     seen: set = field(default_factory=set)  # counters taken within REPLAY_WINDOW of the newest
     counters: deque = field(default_factory=lambda: deque(maxlen=COUNTERS))
@@ -161,11 +163,24 @@ class DatagramPort:
                 self.bad += 1
                 refused(str(exc), f"{sender[0]}:{sender[1]}")
                 continue
+            except SignatureError as exc:
+                # A worker started again signs under its new key before the key has come up
+                # the link (or its old one's last ones come after): a few in a row are that,
+                # not an attack; told of at the 20th in a row, the 200th, ...
+                self.bad += 1
+                lane = self.lanes.get(exc.camera)
+                if lane is not None:
+                    lane.unsigned += 1
+                if lane is None or lane.unsigned in (20, 200, 2000) or lane.unsigned % 20000 == 0:
+                    refused(f"{exc} ({lane.unsigned if lane else 1} in a row)",
+                            f"{sender[0]}:{sender[1]}")  # fmt: skip
+                continue
             except DatagramError as exc:
                 self.bad += 1
                 refused(str(exc), f"{sender[0]}:{sender[1]}")
                 continue
             lane = self.lanes[d.camera]
+            lane.unsigned = 0
             if not lane.fresh(d.n):
                 lane.replayed += 1
                 continue

@@ -123,7 +123,6 @@ class HubStats:
     impostors: int = 0  # messages of one camera from another's link, refused
     implausible: int = 0  # measurements of pairs not the site's or values out of range
     events_held: int = 0  # camera events over the rate, not recorded
-    datagrams_refused: int = 0  # datagrams too large, not ours, not signed by a camera's key
     last_error: str | None = None
 
 
@@ -167,7 +166,7 @@ class Hub:
         self.dgram: DatagramPort | None = None  # the cameras that send datagrams too
         try:
             self._open_sockets(keys)
-            self._open_datagrams(datagram_port)
+            self._open_datagrams(datagram_port, keys is not None)
             self.db = open_store(self.store_path)
             self.site_id = site_id_for(self.db, site)
             self.session_id, self.resumed = open_session(self.db, self.site_id, new=new_session)
@@ -195,6 +194,7 @@ class Hub:
             stored_frontiers(self.db, self.session_id, self.cameras) if self.resumed else None,
             check=lambda body: implausible(body, self.cone_of),
             taken=lambda camera: self.cameras[camera].taken.keys(),
+            took=self._took,
         )
         self.stats = HubStats()
         self._last_session_s = 0.0
@@ -244,6 +244,10 @@ class Hub:
                     )  # fmt: skip
         text = "hub resumed the session" if self.resumed else "hub started a new session"
         self.recorder.event(now, "hub", "hub", text, data)
+        if self.datagrams_off:
+            self.recorder.event(now, "datagrams", "hub", self.datagrams_off)
+        if self.resumed:
+            self._taken_stored()
         log.info(
             "%s hub: site %r (%s), session %d %s, publish %s, control %s, store %s, pid %d",
             software_version(), site.name, site.path, self.session_id,
@@ -327,10 +331,21 @@ class Hub:
                     "endpoint in the site file or pass --connect tcp://HOST:PORT"
                 ) from None
 
-    def _open_datagrams(self, port: int) -> None:
+    def _open_datagrams(self, port: int, curve: bool) -> None:
         """A UDP socket on each address of this host that faces a camera sending datagrams
-        (a camera whose host does not resolve sends over its link alone, and is told of)."""
+        (a camera whose host does not resolve sends over its link alone, and is told of).
+        Only with CURVE (--keys): without it the key and the nonce cross the plain link, and a
+        process on the box that holds another camera's endpoint could forge them."""
         facing = {}
+        wanted = [c.id for c in self.site.cameras if c.datagrams]
+        self.datagrams_off = None
+        if wanted and not curve:
+            self.datagrams_off = (
+                f"cameras {', '.join(wanted)} have datagrams = true, but the hub runs without "
+                "--keys: their links alone carry their measurements (datagrams need CURVE keys)"
+            )
+            log.warning(self.datagrams_off)
+            return
         for c in self.site.cameras:
             if c.datagrams:
                 endpoint = camera_endpoint(self.site, c)
@@ -449,10 +464,9 @@ class Hub:
                     log.exception("handling a datagram failed")
 
     def _datagram_refused(self, text: str, sender: str | None, now: float) -> None:
-        self.stats.datagrams_refused += 1
         self._say(
             now, "security", "hub", f"refused a datagram{f' from {sender}' if sender else ''}: "
-            f"{text}", {"count": self.stats.datagrams_refused},
+            f"{text}", {"count": self.dgram.bad},
         )  # fmt: skip
 
     def _relink(self, now: float) -> None:
@@ -588,6 +602,10 @@ class Hub:
             return
         seq = body["seq"]
         t_s = float(body["t_s"])
+        if msg.kind == "health" and view.new_run(body, received_s):  # its meas say so
+            log.info("camera %s: a later run of its worker (pid %s)", msg.name, body.get("pid"))
+        if datagram and t_s < view.run_first_t_s:
+            return  # of a worker run before this one: a straggler, not news
         two_ways = msg.kind == "meas" and view.datagrams  # the link and datagrams
         way = "datagram" if datagram else "link"
         first = view.taken_by(seq, t_s) if two_ways else None
@@ -602,6 +620,9 @@ class Hub:
         if first is not None and verdict != "stale":  # the same way brought it again
             view.stale += 1
             verdict = "stale"
+        if verdict == "stale" and datagram:
+            view.stale -= 1  # datagrams repeat by design: dropped unseen
+            return
         if verdict == "stale":
             self._say(
                 received_s, "stale", msg.name,
@@ -628,7 +649,8 @@ class Hub:
             if verdict != "filled":
                 view.measured(body, received_s)
             if not datagram:
-                self.catchup.live(msg.name, seq, body["t_s"], received_s)
+                restarted = verdict == "restarted"
+                self.catchup.live(msg.name, seq, body["t_s"], received_s, restarted)
             for m in protocol.measurements(msg):
                 view.pair_seen(m, received_s)
                 self.recorder.pair(m, seq, received_s)
@@ -675,6 +697,27 @@ class Hub:
         else:
             self.recorder.snapshot(body, received_s)
             self.lvc.send(frames)
+
+    def _taken_stored(self) -> None:
+        """A resumed session: each datagram camera's newest stored measurements taken, so that
+        the first datagrams to this hub, which carry the ones before them, add nothing twice."""
+        now = time.time()
+        for camera, view in self.cameras.items():
+            if not view.datagrams:
+                continue
+            rows = self.db.execute(
+                "select seq, t_s from pair_measurements where session_id = ? and camera = ? "
+                "order by t_s desc limit 64",
+                [self.session_id, camera],
+            ).fetchall()
+            for seq, t_s in reversed(rows):
+                view.take(int(seq), float(t_s), "store", now)
+
+    def _took(self, camera: str, seq: int, t_s: float) -> None:
+        """A measurement the catch-up recorded late: taken, so no datagram records it again."""
+        view = self.cameras[camera]
+        if view.datagrams:
+            view.take(seq, t_s, "spool", time.time())
 
     def _link(self, camera: str) -> dict:
         link = self.catchup.link(camera)
@@ -1080,7 +1123,7 @@ class Hub:
             "lost_messages": {k: v.lost_messages for k, v in self.cameras.items()},
             "links": {c: self._link(c) for c in self.cameras},
             "datagrams": None if self.dgram is None else self.dgram.bound,
-            "datagrams_refused": self.stats.datagrams_refused,
+            "datagrams_refused": 0 if self.dgram is None else self.dgram.bad,
             "stale_messages": {k: v.stale for k, v in self.cameras.items()},
             "impostors": self.stats.impostors,
             "implausible": self.stats.implausible,
