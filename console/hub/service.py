@@ -626,7 +626,8 @@ class Hub:
         if verdict == "stale":
             self._say(
                 received_s, "stale", msg.name,
-                f"camera {msg.name}: {msg.kind} seq {seq} not after {view.last_seq[msg.kind]}: "
+                f"camera {msg.name}: {msg.kind} seq {seq} not after "
+                f"{view.last_seq.get(msg.kind, 'its run began')}: "
                 f"a replay or a repeat, dropped ({view.stale} so far)",
                 {"stale": view.stale},
             )  # fmt: skip
