@@ -36,6 +36,21 @@ def keys(tmp_path):
 
 
 @pytest.fixture
+def hub_of(site, tmp_path):
+    """Hub processes of the site; whatever a test does, none outlives it."""
+    made = []
+
+    def make(*extra: str) -> Hub:
+        made.append(Hub(site, tmp_path, *extra))
+        return made[-1]
+
+    yield make
+    for hub in made:
+        if hub.proc.poll() is None:
+            hub.close()
+
+
+@pytest.fixture
 def site(tmp_path):
     """c2-p5 with drone-d2 sending datagrams."""
     site = parse_site(write_live_site("c2-p5", "thesis", 10.0, tmp_path))
@@ -126,7 +141,7 @@ def session_body(hub: Hub, test, timeout_s: float = 20.0) -> dict | None:
     return None
 
 
-def test_each_measurement_is_recorded_once_whichever_way_brings_it_first(site, keys, tmp_path):
+def test_each_measurement_is_recorded_once_whichever_way_brings_it_first(site, keys, hub_of):
     """Seqs 0-4 by the link only; 5-9 by a datagram and then the link; 10-14 the other way
     round; 16 by a datagram before 15; 17-21 by datagrams alone while the link skips them (a
     link that dropped), 19 lost both ways. Then seq 6 again in a datagram with another offset,
@@ -134,7 +149,7 @@ def test_each_measurement_is_recorded_once_whichever_way_brings_it_first(site, k
     seq 7 again on the link. Each of 0-23 but 19 is recorded once with its true offset, none
     late; only 19 is asked of the worker's spool; the repeats are refused as such, the forged
     as security events, and nothing but 19 is counted lost; no restart."""
-    hub = Hub(site, tmp_path, "--keys", str(keys))
+    hub = hub_of("--keys", str(keys))
     worker = DatagramWorker(site, keys)
     try:
         worker.until_heard(hub)
@@ -213,13 +228,15 @@ def test_each_measurement_is_recorded_once_whichever_way_brings_it_first(site, k
     assert any(f"camera '{OTHER}', which has given no key" in t for t in said), said
 
 
-def test_a_real_worker_sends_datagrams_and_a_restarted_one_under_a_new_key(site, keys, tmp_path):
+def test_a_real_worker_sends_datagrams_and_a_restarted_one_under_a_new_key(
+    site, keys, tmp_path, hub_of
+):
     """`topside worker` and `topside hub`: the hub takes the worker's key, measurements come
     first by datagram too, none is recorded twice and none is missing; the worker's health
     says it sends to one hub. Started again, the worker sends under a new key, which the hub
     takes; nothing is refused."""
     store = tmp_path / "store.sqlite"
-    hub = Hub(site, tmp_path, "--keys", str(keys))
+    hub = hub_of("--keys", str(keys))
     cmd = [*TOPSIDE, "worker", "--camera", CAMERA, "--site", str(site.path), "--keys", str(keys)]
     worker = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
     keyed = "select count(*) from events where kind = 'datagrams'"
@@ -255,10 +272,10 @@ def test_a_real_worker_sends_datagrams_and_a_restarted_one_under_a_new_key(site,
     assert store.exists()
 
 
-def test_without_keys_the_hub_asks_for_no_datagrams_and_says_why(site, tmp_path):
+def test_without_keys_the_hub_asks_for_no_datagrams_and_says_why(hub_of):
     """A plain hub (no --keys): the key and the nonce would cross a link anyone on the box
     can read, so datagrams are off; an event says so and the links carry everything."""
-    hub = Hub(site, tmp_path)
+    hub = hub_of()
     try:
         said = "select count(*) from events where kind = 'datagrams' and text like ?"
         assert hub.wait(said, 1, "%need CURVE keys%") == 1
@@ -268,15 +285,13 @@ def test_without_keys_the_hub_asks_for_no_datagrams_and_says_why(site, tmp_path)
         assert hub.close() == 0
 
 
-def test_a_worker_started_again_during_a_long_silence_is_taken_at_its_first_heartbeat(
-    site, tmp_path
-):
+def test_a_worker_started_again_during_a_long_silence_is_taken_at_its_first_heartbeat(site, hub_of):
     """A worker at seq 1500 goes silent (a radio cut) and is started again; it is back at seq
     1200 of its new run, past the 1000 a restart is judged by. Its new run's heartbeat (a
     later started_s) says so: the new run's measurements are recorded, not stale. A replay of
     the old run's heartbeat says nothing, and the old run's measurement after it is stale
     although its seq is past the new run's."""
-    hub = Hub(site, tmp_path)
+    hub = hub_of()
     worker = Worker(site, OTHER)
     try:
         first_run = time.time() - 600.0
