@@ -141,8 +141,8 @@ def hub_arguments(p: argparse.ArgumentParser) -> None:
         default=0,
         metavar="PORT",
         help="the UDP port for the measurements of cameras with datagrams = true in the site "
-        "file (a drone's radio link), on each address of this host that faces one; default 0: "
-        "one the system picks, said in the hub's log; the workers must reach it",
+        "file (a drone's radio link; only with --keys), on each address of this host that faces "
+        "one; default 0: one the system picks, said in the hub's log; the workers must reach it",
     )
     p.add_argument("--seconds", type=positive, help="stop after this long (tests, demos)")
     p.add_argument(
