@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from console.cli.demo import write_live_site
 from db.site import camera_endpoint
 from db.sitefile import parse_site, site_to_toml
+from tests import test_hostile_hub
 from tests.test_hostile_hub import CAMERA, OTHER, PAIRS, Hub, Worker
 from tests.test_live import TOPSIDE, stop
 from worker import protocol
@@ -35,19 +36,8 @@ def keys(tmp_path):
     return tmp_path / "keys"
 
 
-@pytest.fixture
-def hub_of(site, tmp_path):
-    """Hub processes of the site; whatever a test does, none outlives it."""
-    made = []
-
-    def make(*extra: str) -> Hub:
-        made.append(Hub(site, tmp_path, *extra))
-        return made[-1]
-
-    yield make
-    for hub in made:
-        if hub.proc.poll() is None:
-            hub.close()
+# Hub processes of this module's site, each stopped at teardown whatever the test did
+hub_of = test_hostile_hub.hub_of
 
 
 @pytest.fixture

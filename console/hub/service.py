@@ -549,7 +549,8 @@ class Hub:
     ) -> None:
         """One worker's message, from a link that speaks for camera `source` (None: any), or
         from a datagram signed by that camera's worker (only `meas`)."""
-        self.stats.received += 0 if datagram else 1  # the link's messages (datagrams: lanes)
+        if not datagram:  # the link's messages (the datagrams are counted by their lanes)
+            self.stats.received += 1
         try:
             msg = protocol.decode(frames)
         except ProtocolError as exc:
