@@ -43,8 +43,53 @@ def _interp(t: np.ndarray, v: np.ndarray, at: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(at, t, v[:, a], left=np.nan, right=np.nan) for a in range(3)], 1)
 
 
-def errors_table(name: str, cones: list[dict], preds: list[dict], monitored: list[str]) -> list:
-    """Lines of the error and coverage table, the monitored cones pooled per axis."""
+NOISE_M = 0.003  # the synthetic seas' measurement noise, and the bound's
+
+
+def linear_bound(field, config: PredictorConfig, noise_m: float = NOISE_M) -> dict:
+    """Per report horizon, (3,) the RMS error / motion RMS of the best any linear predictor can
+    do from config.lags samples of all three axes at config.rate_hz, knowing the sea's true
+    covariance (worker.sim.waves) and the noise: the floor the targets meet or not. The wave
+    motion is Gaussian, so no predictor from that history does better in the mean."""
+    lags = np.arange(config.lags) * config.lag_step
+    dt = config.dt_s
+    d = lags[None, :] - lags[:, None]  # l_j - l_i: E[u(t-l_i) u(t-l_j)^T] = C(l_j - l_i)
+    R = field.covariance_m2(d.reshape(-1) * dt).reshape(lags.size, lags.size, 3, 3)
+    R = R.transpose(0, 2, 1, 3).reshape(3 * lags.size, 3 * lags.size)
+    R += noise_m**2 * np.eye(R.shape[0])
+    var = np.diag(field.covariance_m2(np.zeros(1))[0])
+    out = {}
+    for h in REPORT_HORIZONS_S:
+        # E[u(t+h) u(t-l)^T] = C(h + l): rows (l, a), columns the predicted axis
+        P = field.covariance_m2(h + lags * dt).transpose(0, 2, 1).reshape(3 * lags.size, 3)
+        err = var - (P * np.linalg.solve(R, P)).sum(axis=0)
+        out[h] = np.sqrt(np.clip(err, 0.0, None) / var)
+    return out
+
+
+def _bundle_waves(folder: Path):
+    """The sim's wave field of a rendered bundle (bundle.json), None without waves."""
+    import json
+
+    from worker.sim.waves import WaveField, WaveSpec
+
+    meta = (
+        json.loads((folder / "bundle.json").read_text())
+        if (folder / "bundle.json").exists()
+        else {}
+    )
+    w = (meta.get("motion") or {}).get("waves")
+    if not w:
+        return None
+    keys = ("hs_m", "tp_s", "heading_deg", "spreading_s", "gamma", "components", "seed")
+    return WaveField(WaveSpec(**{k: w[k] for k in keys if k in w}))
+
+
+def errors_table(
+    name: str, cones: list[dict], preds: list[dict], monitored: list[str], bound=None
+) -> list:
+    """Lines of the error and coverage table, the monitored cones pooled per axis; bound: the
+    linear_bound beside them (rendered: the sea's translation alone, the cones also tilt)."""
     acc = {h: {"ours": [], "hold": [], "cv": [], "in": []} for h in REPORT_HORIZONS_S}
     motion = []
     for cone in monitored:
@@ -67,14 +112,15 @@ def errors_table(name: str, cones: list[dict], preds: list[dict], monitored: lis
             acc[h]["in"].append(np.abs(e) <= 2 * p[ok, 3:])
     rms = np.sqrt((np.concatenate(motion) ** 2).mean(axis=0))
     out = [f"{name}: motion RMS x {rms[0]:.3f} y {rms[1]:.3f} z {rms[2]:.3f} m"]
-    out.append("  horizon axis   ours   hold     cv   2σ coverage   n")
+    out.append("  horizon axis   ours   hold     cv  bound   2σ coverage   n")
     for h in REPORT_HORIZONS_S:
         errs = {k: np.concatenate(acc[h][k]) for k in ("ours", "hold", "cv")}
         cover = np.concatenate(acc[h]["in"]).mean(axis=0)
         for a, axis in enumerate("xyz"):
             f = {k: math.sqrt(float((e[:, a] ** 2).mean())) / rms[a] for k, e in errs.items()}
+            floor = f"{bound[h][a]:6.2f}" if bound is not None else "     -"
             out.append(
-                f"  {h:5.0f} s {axis:>4} {f['ours']:6.2f} {f['hold']:6.2f} {f['cv']:6.2f}"
+                f"  {h:5.0f} s {axis:>4} {f['ours']:6.2f} {f['hold']:6.2f} {f['cv']:6.2f} {floor}"
                 f"   {100 * cover[a]:9.1f} %   {len(errs['ours'])}"
             )
     return out
@@ -167,9 +213,10 @@ def bundle_report(folder: Path, k_sigmas: tuple[float, ...] = ()) -> list[str]:
     limits = _limits(folder / "site.toml", sorted({r["cone"] for r in cones}))
     predict_file(cones_csv, folder / "pred.csv", limits)
     preds = _read(folder / "pred.csv")
-    lines = errors_table(
-        f"{folder.name} (tracked, cones {' '.join(monitored)})", cones, preds, monitored
-    )
+    waves = _bundle_waves(folder)
+    bound = linear_bound(waves, PredictorConfig()) if waves is not None else None
+    name = f"{folder.name} (tracked, cones {' '.join(monitored)})"
+    lines = errors_table(name, cones, preds, monitored, bound)
     lines += _window_lines(cones, preds, monitored, limits)
     return lines + _other_bands(cones, monitored, limits, k_sigmas)
 
@@ -234,8 +281,9 @@ def synthetic_report(
     from worker.sim.waves import WaveField, WaveSpec
 
     t = np.arange(0.0, duration_s, 1 / 15)
-    x = WaveField(WaveSpec(hs_m=hs_m, tp_s=tp_s, seed=seed)).displacement_m(t)
-    x += np.random.default_rng(seed).normal(0.0, 0.003, x.shape)
+    field = WaveField(WaveSpec(hs_m=hs_m, tp_s=tp_s, seed=seed))
+    x = field.displacement_m(t)
+    x += np.random.default_rng(seed).normal(0.0, NOISE_M, x.shape)
     cones = [
         {"t_s": f"{ti:.6f}", "frame": str(k), "cone": c, "quality": "fused",
          "dx_m": f"{xi[0]:.6f}", "dy_m": f"{xi[1]:.6f}", "dz_m": f"{xi[2]:.6f}"}
@@ -244,7 +292,7 @@ def synthetic_report(
     limits = Limits({"A": 0.150, "B": 0.150})
     preds = list(predict_rows(_feed(cones), limits, PredictorConfig()))
     name = f"sea Hs {hs_m} m Tp {tp_s} s seed {seed} (sim truth + 3 mm noise, not tracked)"
-    lines = errors_table(name, cones, preds, ["A", "B"])
+    lines = errors_table(name, cones, preds, ["A", "B"], linear_bound(field, PredictorConfig()))
     lines += _window_lines(cones, preds, ["A", "B"], limits)
     return lines + _other_bands(cones, ["A", "B"], limits, k_sigmas)
 
@@ -266,9 +314,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     c = PredictorConfig()
     print(
-        f"predictor: {c.rate_hz:g} Hz, {c.lags} lags x {c.lag_step}, fit over the last "
+        f"predictor: {c.method}, {c.rate_hz:g} Hz, {c.lags} lags x {c.lag_step}, fit over the last "
         f"{c.fit_s:g} s (first forecast after {c.min_fit_s:g} s), refit every {c.refit_s:g} s, "
         f"ridge {c.ridge:g}; scored from {WARM_S:g} s; ratios are RMS error / motion RMS"
+    )
+    print(
+        f"bound: the best linear predictor from the same {c.lags / c.rate_hz:g} s of history, "
+        f"knowing the sea's true covariance, {1000 * NOISE_M:g} mm noise (linear_bound)"
     )
     print()
     for folder in args.bundles:

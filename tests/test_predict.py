@@ -16,6 +16,8 @@ from console.tracking.predict import (
     MotionPredictor,
     PredictorConfig,
     Window,
+    ar_ahead,
+    burg,
     first_run,
     next_window,
     quiet_mask,
@@ -243,4 +245,47 @@ def test_a_crane_starting_to_lower_withholds_the_forecast_at_once():
             elif p.forecast() is not None:
                 given.append(t[k])
         assert forecasting  # up to the start, the sea alone never withheld one
-        assert p.changes >= 1 and given and max(given) - 200.0 < 5.0, (seed, given[-1:])
+        # withheld within 5 s; back only once the new course (and the 2 s kept from before the
+        # restart) fills min_fit_s
+        back = 200.0 + p.config.min_fit_s - p.config.change_keep_s
+        assert p.changes >= 1 and given and min(given) < 205.0, (seed, given[:1])
+        assert all(g < 205.0 or g >= back for g in given), (seed, given[-1:])
+
+
+def test_burg_recovers_a_known_autoregressive_model_and_its_forecasts():
+    """A resonance like a sea's (AR(2), poles at radius 0.97, a 8 s period at 4 Hz): Burg's
+    method gives its coefficients and innovation variance back from 3 minutes; the iterated
+    gains are the model run forward, and the impulse response the known psi weights."""
+    rng = np.random.default_rng(5)
+    r, w = 0.97, 2 * math.pi / 32
+    a_true = np.array([2 * r * math.cos(w), -(r**2)])
+    x = np.zeros(720 + 200)
+    e = rng.normal(0.0, 0.01, x.size)
+    for k in range(2, x.size):
+        x[k] = a_true @ x[k - 2 : k][::-1] + e[k]
+    a, var = burg(x[200:], 2)
+    np.testing.assert_allclose(a, a_true, atol=0.02)
+    assert 0.8 < var / 0.01**2 < 1.2, var
+    var6 = burg(x[200:], 6)[1]  # more orders than it has fit a little of the noise, no more
+    assert 0.9 * var < var6 <= var, (var6, var)
+    gain, psi = ar_ahead(a_true, 10)
+    history = list(x[:50])
+    for _ in range(10):
+        history.append(a_true @ np.array(history[-2:])[::-1])
+    recent = x[:50][::-1][:2]
+    np.testing.assert_allclose(recent @ gain, history[50:], rtol=1e-9, atol=1e-12)
+    expected = [1.0, a_true[0]]
+    for _ in range(8):
+        expected.append(a_true @ np.array(expected[-2:])[::-1])
+    np.testing.assert_allclose(psi, expected, rtol=1e-9)
+
+
+def test_the_wave_covariance_is_the_long_run_average_of_the_motion():
+    """WaveField.covariance_m2, which bench/prediction.py's bound rests on, against 10 000 s."""
+    from worker.sim.waves import WaveField, WaveSpec
+
+    field = WaveField(WaveSpec(hs_m=1.0, tp_s=8.0, seed=3))
+    u = field.displacement_m(np.arange(0.0, 10000.0, 0.25))
+    for lag in (0, 8, 20):
+        seen = u[lag:].T @ u[: len(u) - lag] / (len(u) - lag)
+        np.testing.assert_allclose(seen, field.covariance_m2(np.array([lag * 0.25]))[0], atol=1e-3)

@@ -134,3 +134,20 @@ class WaveField:
         out[:, 1] = horizontal @ np.sin(heading)
         out[:, 2] = -np.sin(arg) @ (amp * omega)
         return out
+
+    def covariance_m2(self, lag_s: np.ndarray) -> np.ndarray:
+        """E[u(t + lag) u(t)^T] of the motion u = displacement_m over the random phases (the
+        long-run average of one record, the sum being ergodic): (n,) -> (n, 3, 3)."""
+        omega, amp, heading, _ = self._components
+        lag = np.atleast_1d(np.asarray(lag_s, dtype=np.float64))
+        cos, sin = np.cos(np.outer(lag, omega)), np.sin(np.outer(lag, omega))
+        half = amp**2 / 2
+        way = (np.cos(heading), np.sin(heading))
+        out = np.empty((lag.size, 3, 3))
+        for a in range(2):
+            for b in range(2):
+                out[:, a, b] = cos @ (half * way[a] * way[b])
+            out[:, a, 2] = sin @ (half * way[a])  # horizontal a quarter period ahead of heave
+            out[:, 2, a] = -out[:, a, 2]
+        out[:, 2, 2] = cos @ half
+        return out
