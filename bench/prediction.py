@@ -306,6 +306,13 @@ def main(argv: list[str] | None = None) -> int:
         "--k-sigma", type=float, nargs="*", default=(), help="windows also with these bands"
     )
     ap.add_argument("--seas", help="synthetic seas to run, e.g. 0,1 (default all)")
+    ap.add_argument(
+        "--sea",
+        action="append",
+        default=[],
+        metavar="HS,TP,SEED",
+        help="a synthetic sea of your own (repeatable), e.g. 1.2,9,43",
+    )
     ap.add_argument("--render", type=Path, metavar="DIR", help="render and replay RENDERED")
     args = ap.parse_args(argv)
     if args.render:
@@ -325,12 +332,19 @@ def main(argv: list[str] | None = None) -> int:
     print()
     for folder in args.bundles:
         print("\n".join(bundle_report(folder, tuple(args.k_sigma))), flush=True)
+    seas = []
     if args.synthetic:
         which = [int(x) for x in args.seas.split(",")] if args.seas else range(len(SYNTHETIC))
-        for i in which:
-            hs, tp, seed = SYNTHETIC[i]
-            lines = synthetic_report(hs, tp, seed, args.duration, tuple(args.k_sigma))
-            print("\n".join(lines), flush=True)
+        seas += [SYNTHETIC[i] for i in which]
+    for text in args.sea:
+        try:
+            hs, tp, seed = text.split(",")
+            seas.append((float(hs), float(tp), int(seed)))
+        except ValueError:
+            ap.error(f"--sea {text!r}: give HS,TP,SEED, e.g. 1.2,9,43")
+    for hs, tp, seed in seas:
+        lines = synthetic_report(hs, tp, seed, args.duration, tuple(args.k_sigma))
+        print("\n".join(lines), flush=True)
     return 0
 
 
