@@ -121,8 +121,9 @@ class MotionPredictor:
         self._slow_t = 0.0
         self._mean = np.zeros(3)
         self._prior: np.ndarray | None = None  # (steps, 4) fit residual RMS: x, y, z, heave
+        self._fit_scale = np.ones(4)  # the wave part's RMS over the fit: x, y, z, z
         self._next_fit = 0
-        # grid index -> (predicted (steps, 4), the local wave RMS then (4,))
+        # grid index -> (predicted (steps, 4), the scales then (steps, 4): _scales)
         self._made: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._errors: list[np.ndarray] = []  # per grid step: (steps, 4) errors, nan unknown
         self._errors_first = 0
@@ -218,10 +219,10 @@ class MotionPredictor:
         for k in range(1, n + 1):
             made = self._made.get(i - k)
             if made is not None:
-                row[k - 1, :3] = (v - made[0][k - 1, :3]) / made[1][:3]
+                row[k - 1, :3] = (v - made[0][k - 1, :3]) / made[1][k - 1, :3]
             made = self._made.get(i - 1 - k)
             if made is not None:
-                row[k - 1, 3] = (heave - made[0][k - 1, 3]) / made[1][3]
+                row[k - 1, 3] = (heave - made[0][k - 1, 3]) / made[1][k - 1, 3]
         self._errors.append(row)  # in units of the local wave RMS when each forecast was made
         self._made.pop(i - n - 1, None)
 
@@ -265,7 +266,8 @@ class MotionPredictor:
         self._coef = coef
         self._slow, self._slow_t = slow, float(t[-1])
         scale = np.sqrt(np.nanmean(w**2, axis=0))
-        self._prior = prior / np.maximum(scale[[0, 1, 2, 2]], c.scale_floor_m)
+        self._fit_scale = np.maximum(scale[[0, 1, 2, 2]], c.scale_floor_m)
+        self._prior = prior / self._fit_scale
         return True
 
     def _autoregressive(self, w: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
@@ -428,6 +430,16 @@ class MotionPredictor:
         w = c.prior_weight
         return np.sqrt((sq + w * prior**2) / (count + w))
 
+    def _scales(self, i: int) -> np.ndarray:
+        """(steps, 4) the scale σ is scored in and made of, per step ahead: the local wave RMS
+        (_local_scale) weighted exp(-lead / local_s), the fit's RMS the rest. A quiet spell or
+        a big group says much about the next seconds and little about the waves 10 s on: with
+        the local scale alone, 2σ held 81-92 % of the outcomes 10 s ahead on four seas."""
+        c = self.config
+        lead = np.arange(1, c.steps + 1) * c.dt_s
+        w = np.exp(-lead / c.local_s)[:, None]
+        return self._local_scale(i)[None, :] ** w * self._fit_scale[None, :] ** (1.0 - w)
+
     def _local_scale(self, i: int) -> np.ndarray:
         """(4,) the wave part's RMS over the last local_s, x y z z: the errors grow with the
         waves, so σ is scored in these units and a quiet spell gets a narrower band."""
@@ -464,7 +476,7 @@ class MotionPredictor:
         )
         path = np.concatenate([raw[-1:], wave + slow_ahead], axis=0)  # (steps + 1, 3)
         heave = np.gradient(path[:, 2], c.dt_s)
-        scale = self._local_scale(i)
+        scale = self._scales(i)
         self._made[i] = (np.concatenate([path[1:], heave[1:, None]], axis=1), scale)
         sigma = np.concatenate([np.zeros((1, 4)), self._sigma() * scale], axis=0)
         kc = round(c.change_lead_s * c.rate_hz)
