@@ -22,6 +22,13 @@ import numpy as np
 from db.site import DEFAULT_HEAVE_SPEED_LIMIT_MPS, DEFAULT_WINDOW_MIN_S, Site
 
 RATE_HZ = 4.0
+ROUNDING = 1e-12  # of the signal's power: below it Burg's recursion stops (rounding only)
+MAX_POLE_RADIUS = 0.999  # per sample: a resonance rings down over at least 1000 samples
+FALLBACK_ORDERS = (64, 32, 16)  # shorter models for a history broken within the longest
+# a wave part further from its mean than this many of its RMS over the fit is no wave of the
+# sea (a Gaussian sea passes 6 RMS once in 10^9 samples): a step (a 2 m one was forecast to
+# go on to 22 m for 0.7 s) or a new course, and no forecast is made from it
+OUTSIDE_SIGMAS = 6.0
 REPORT_HORIZONS_S = (2.0, 5.0, 10.0)  # the columns of `topside predict`
 
 
@@ -116,7 +123,8 @@ class MotionPredictor:
         self._first = 0  # absolute grid index of _values[0]; grid time = index * dt
         self._values: list[np.ndarray] = []  # (3,) per grid step, nan across long gaps
         self._last: tuple[float, np.ndarray] | None = None
-        self._coef: np.ndarray | None = None  # (3 lags + 1, 3 steps)
+        self._coef: np.ndarray | None = None  # (3 lags, 3 steps)
+        self._shorter: dict[int, np.ndarray] = {}  # order -> (3 order, 3 steps): after a gap
         self._slow: np.ndarray | None = None  # (3, 2): per axis, value and slope at _slow_t
         self._slow_t = 0.0
         self._mean = np.zeros(3)
@@ -278,24 +286,35 @@ class MotionPredictor:
         sea from a few minutes of data where the sample covariances (Yule-Walker) smear it: on
         seven unseen seas it took the 2 s error from 0.48 to 0.30 of the motion's RMS."""
         c = self.config
-        bad = np.flatnonzero(~np.isfinite(w).all(axis=1))
-        run = w[bad[-1] + 1 :] if bad.size else w
-        p = min(c.lags, len(run) // 3)  # the order the data carry: 20 s from the first minute
-        if len(run) < round(c.min_fit_s * c.rate_hz) // 2 or p < 2:
+        good = np.isfinite(w).all(axis=1)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], good.astype(int), [0]])))
+        runs = [w[s:e] for s, e in zip(edges[::2], edges[1::2], strict=True)]
+        runs = [r for r in runs if len(r) > min(FALLBACK_ORDERS)]  # long enough to inform
+        n = sum(len(r) for r in runs)
+        longest = max((len(r) for r in runs), default=0)
+        # the order the data carry: a third of them (80 at the first forecast), and under the
+        # longest unbroken stretch
+        p = min(c.lags, n // 3, longest - 1)
+        if n < round(c.min_fit_s * c.rate_hz) // 2 or p < 2:
             return None, np.zeros((c.steps, 4))
         coef = np.zeros((c.lags, 3, c.steps, 3))
         rms = np.zeros((c.steps, 3))
+        shorter = {q: np.zeros((q, 3, c.steps, 3)) for q in FALLBACK_ORDERS if q < p}
         for a in range(3):
-            ar, innovation = burg(run[:, a], p)
+            ar, innovation = burg([r[:, a] for r in runs], p)
             gain, psi = ar_ahead(ar, c.steps)
             coef[:p, a, :, a] = gain
+            for q, cq in shorter.items():
+                cq[:, a, :, a] = ar_ahead(burg([r[:, a] for r in runs], q)[0], c.steps)[0]
             # Akaike's final prediction error: a model fitted to n samples errs on new data
             # by (n + p) / (n - p) of its own residual (its coefficients are estimates)
-            fpe = (len(run) + p) / (len(run) - p)
+            fpe = (n + p) / (n - p)
             rms[:, a] = np.sqrt(fpe * innovation * np.cumsum(psi**2))
-        z = run[:, 2]
-        ratio = float(np.std(np.diff(z))) / c.dt_s / max(float(np.std(z)), 1e-9)
+        z = np.concatenate([r[:, 2] for r in runs])
+        dz = np.concatenate([np.diff(r[:, 2]) for r in runs])
+        ratio = float(np.std(dz)) / c.dt_s / max(float(np.std(z)), 1e-9)
         prior = np.concatenate([rms, ratio * rms[:, 2:3]], axis=1)
+        self._shorter = {q: cq.reshape(3 * q, 3 * c.steps) for q, cq in shorter.items()}
         return coef.reshape(3 * c.lags, 3 * c.steps), prior
 
     def _least_squares(self, w: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
@@ -401,6 +420,7 @@ class MotionPredictor:
         del self._values[:cut]
         self._first += cut
         self._coef = self._slow = self._prior = None
+        self._shorter = {}
         self._forecast = None
         self._misses.clear()
         self._miss_sigmas.clear()
@@ -465,10 +485,21 @@ class MotionPredictor:
         t = np.arange(i + 1 - span, i + 1) * c.dt_s
         slow = self._slow[:, 0][None, :] + np.outer(t - self._slow_t, self._slow[:, 1])
         w = raw - slow
+        if np.any(np.abs(w[-1] - self._mean) > OUTSIDE_SIGMAS * self._fit_scale[:3]):
+            return None  # the present is no wave of this sea: a step, or the course changed
         x = self._lag_rows(w - self._mean, np.array([span - 1]))[:, :-1]
+        coef = self._coef
         if not np.all(np.isfinite(x)):
-            return None
-        wave = (x @ self._coef).reshape(c.steps, 3) + self._mean
+            # a gap within the longest model's lags: the longest shorter model that fits in
+            # the history since (the same fit's lower orders), else none
+            whole = np.isfinite(x).reshape(-1, 3).all(axis=1)
+            since = int(np.argmin(whole)) if not whole.all() else whole.size
+            fits = [q for q in self._shorter if q <= since]
+            if not fits:
+                return None
+            coef = self._shorter[max(fits)]
+            x = x[:, : coef.shape[0]]
+        wave = (x @ coef).reshape(c.steps, 3) + self._mean
         lead = np.arange(c.steps + 1) * c.dt_s
         t_now = i * c.dt_s
         slow_ahead = self._slow[:, 0][None, :] + np.outer(
@@ -485,22 +516,51 @@ class MotionPredictor:
         return Forecast(t_now, lead, path, sigma[:, :3], heave, sigma[:, 3])
 
 
-def burg(x: np.ndarray, order: int) -> tuple[np.ndarray, float]:
+def burg(x: np.ndarray | list[np.ndarray], order: int) -> tuple[np.ndarray, float]:
     """AR coefficients a (x_t = a_1 x_(t-1) + ... + a_order x_(t-order) + e_t) and the
     innovation variance of e, by Burg's method: each order's reflection coefficient minimises
-    the forward and backward prediction errors together, so the model is always stable."""
-    f = np.asarray(x, dtype=np.float64).copy()
-    b = f.copy()
+    the forward and backward prediction errors together, so the model is stable. x may be a
+    list of unbroken stretches of one series (gaps between them): their errors are pooled,
+    each stretch taking part up to the orders it is long enough for."""
+    parts = [np.asarray(x, dtype=np.float64)] if isinstance(x, np.ndarray) else list(x)
+    fs = [np.array(part, dtype=np.float64) for part in parts if len(part) > 1]
+    bs = [f.copy() for f in fs]
     a = np.zeros(0)
-    var = float(np.mean(f**2))
-    for m in range(min(order, len(f) - 1)):
-        ff, bb = f[m + 1 :], b[m:-1]
-        den = float(ff @ ff + bb @ bb)
-        k = 2.0 * float(ff @ bb) / den if den > 0 else 0.0
+    n = sum(len(f) for f in fs)
+    var = var0 = sum(float(f @ f) for f in fs) / max(n, 1)
+    for m in range(order):
+        live = [j for j, f in enumerate(fs) if len(f) > m + 1]
+        if not live:
+            break
+        num = den = 0.0
+        count = 0
+        for j in live:
+            ff, bb = fs[j][m + 1 :], bs[j][m:-1]
+            num += float(ff @ bb)
+            den += float(ff @ ff + bb @ bb)
+            count += len(ff)
+        if den <= ROUNDING * 2 * count * var0 or var <= ROUNDING * var0:
+            break  # what is left is rounding: orders fitted to it are not stable in floats
+        k = 2.0 * num / den
         a = np.concatenate([a - k * a[::-1], [k]])
-        f[m + 1 :], b[m + 1 :] = ff - k * bb, bb - k * ff
+        for j in live:
+            ff, bb = fs[j][m + 1 :], bs[j][m:-1]
+            fs[j][m + 1 :], bs[j][m + 1 :] = ff - k * bb, bb - k * ff
         var *= 1.0 - k * k
-    return np.pad(a, (0, order - a.size)), var
+    return np.pad(inside(a), (0, order - a.size)), var
+
+
+def inside(a: np.ndarray, radius: float = MAX_POLE_RADIUS) -> np.ndarray:
+    """The AR model a with its poles pulled to within radius of the origin (a_k r^k scales
+    every pole by r): a sea's motion is damped, but a nearly noiseless record (a pure
+    sinusoid, or one quantised to 1 mm) puts Burg's poles on the unit circle, and rounding
+    a hair outside it, where the forecast grows without bound."""
+    if a.size == 0:
+        return a
+    biggest = float(np.abs(np.roots(np.concatenate([[1.0], -a]))).max())
+    if biggest <= radius:
+        return a
+    return a * (radius / biggest) ** np.arange(1, a.size + 1)
 
 
 def ar_ahead(a: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
