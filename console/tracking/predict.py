@@ -301,11 +301,12 @@ class MotionPredictor:
         rms = np.zeros((c.steps, 3))
         shorter = {q: np.zeros((q, 3, c.steps, 3)) for q in FALLBACK_ORDERS if q < p}
         for a in range(3):
-            ar, innovation = burg([r[:, a] for r in runs], p)
+            models = burg_orders([r[:, a] for r in runs], (p, *shorter))
+            ar, innovation = models[p]
             gain, psi = ar_ahead(ar, c.steps)
             coef[:p, a, :, a] = gain
             for q, cq in shorter.items():
-                cq[:, a, :, a] = ar_ahead(burg([r[:, a] for r in runs], q)[0], c.steps)[0]
+                cq[:, a, :, a] = ar_ahead(models[q][0], c.steps)[0]
             # Akaike's final prediction error: a model fitted to n samples errs on new data
             # by (n + p) / (n - p) of its own residual (its coefficients are estimates)
             fpe = (n + p) / (n - p)
@@ -522,15 +523,26 @@ def burg(x: np.ndarray | list[np.ndarray], order: int) -> tuple[np.ndarray, floa
     the forward and backward prediction errors together, so the model is stable. x may be a
     list of unbroken stretches of one series (gaps between them): their errors are pooled,
     each stretch taking part up to the orders it is long enough for."""
+    return burg_orders(x, (order,))[order]
+
+
+def burg_orders(
+    x: np.ndarray | list[np.ndarray], orders: tuple[int, ...]
+) -> dict[int, tuple[np.ndarray, float]]:
+    """burg at each of orders, from one recursion (it passes through every lower order)."""
     parts = [np.asarray(x, dtype=np.float64)] if isinstance(x, np.ndarray) else list(x)
     fs = [np.array(part, dtype=np.float64) for part in parts if len(part) > 1]
     bs = [f.copy() for f in fs]
     a = np.zeros(0)
     n = sum(len(f) for f in fs)
     var = var0 = sum(float(f @ f) for f in fs) / max(n, 1)
-    for m in range(order):
+    out: dict[int, tuple[np.ndarray, float]] = {}
+    top = max(orders)
+    for m in range(top + 1):
+        if m in orders:
+            out[m] = (np.pad(inside(a), (0, m - a.size)), var)
         live = [j for j, f in enumerate(fs) if len(f) > m + 1]
-        if not live:
+        if m == top or not live:
             break
         num = den = 0.0
         count = 0
@@ -547,7 +559,10 @@ def burg(x: np.ndarray | list[np.ndarray], order: int) -> tuple[np.ndarray, floa
             ff, bb = fs[j][m + 1 :], bs[j][m:-1]
             fs[j][m + 1 :], bs[j][m + 1 :] = ff - k * bb, bb - k * ff
         var *= 1.0 - k * k
-    return np.pad(inside(a), (0, order - a.size)), var
+    for q in orders:  # orders the recursion did not reach: the model it stopped at
+        if q not in out:
+            out[q] = (np.pad(inside(a), (0, max(q - a.size, 0)))[:q], var)
+    return out
 
 
 def inside(a: np.ndarray, radius: float = MAX_POLE_RADIUS) -> np.ndarray:
