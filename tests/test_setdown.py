@@ -14,6 +14,7 @@ import zmq
 from console.cli.demo import free_port
 from console.hub.rules import cone_conditions
 from console.hub.service import Hub
+from console.hub.setdown import SetDown
 from console.tracking.cones import ConeState
 from console.tui import present
 from console.tui.app import TopsideConsole
@@ -240,3 +241,26 @@ def test_an_announced_window_is_scored_by_what_the_cones_then_did():
     # one announced 1 s ahead: not scored
     assert (w.announced, w.held) == (2, 1)
     assert [held for *_, held in w.windows] == [True, False]
+
+
+def test_a_cone_that_leaves_its_waves_is_no_longer_said_to_be_learning(tmp_path):
+    """Past its minute of history, a cone whose present is no wave of its sea (a 1 m step)
+    gets no forecast: the line says so, not 'learning the motion (60 of 60 s)'."""
+    ports = {"p1": free_port(), "p2": free_port(), "hub": free_port()}
+    path = tmp_path / "site.toml"
+    path.write_text(SITE.format(**ports))
+    setdown = SetDown(parse_site(path, check_files=False))
+    t0, said = 1.8e9, {}
+    rng = np.random.default_rng(3)
+    for k in range(int(100.0 * FPS)):
+        t = k / FPS
+        dz = 2.0 + 0.2 * math.sin(2 * math.pi * t / 8.0) - (1.0 if t >= 90.0 else 0.0)
+        off = np.array([0.02, -0.01, dz]) + rng.normal(0.0, 0.002, 3)
+        cov = np.eye(3) * 1e-6
+        setdown.track(ConeState(t0 + t, k, "A", off, cov, "fused", 1.0))
+        if k % FPS == 0:
+            setdown.step(t0 + t)
+            said[round(t)] = setdown.words(t0 + t)
+    assert "learning the motion" in said[30]
+    assert not said[85].startswith("window: learning"), said[85]
+    assert said[92] == "window: no forecast now: a cone left its wave motion", said[92]

@@ -49,7 +49,9 @@ class SetDown:
         """What the console shows: the window, none foreseen, or the history still wanted."""
         if not self.predicting:
             need = self.config.min_fit_s
-            have = min(self.watch.history_s(), need)
+            have = self.watch.history_s()
+            if have >= need:  # history enough, yet a cone's present is no wave of its fit
+                return "window: no forecast now: a cone left its wave motion"
             return f"window: learning the motion ({have:.0f} of {need:.0f} s)"
         if self.window is None:
             return no_window_words(self.config.horizon_s)
