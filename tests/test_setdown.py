@@ -264,3 +264,30 @@ def test_a_cone_that_leaves_its_waves_is_no_longer_said_to_be_learning(tmp_path)
     assert "learning the motion" in said[30]
     assert not said[85].startswith("window: learning"), said[85]
     assert said[92] == "window: no forecast now: a cone left its wave motion", said[92]
+
+
+def test_a_cone_gone_silent_makes_no_window_from_its_old_forecast(tmp_path):
+    """A calm heave, then the cone's tracked states stop for 10 s (its cameras lost): the
+    window its last forecast showed was announced on through the whole silence. Now 2 s of
+    silence (hub clock) withdraw it and its strip, and the line says why; the forecast is
+    back 4 s after the data are."""
+    ports = {"p1": free_port(), "p2": free_port(), "hub": free_port()}
+    path = tmp_path / "site.toml"
+    path.write_text(SITE.format(**ports))
+    setdown = SetDown(parse_site(path, check_files=False))
+    t0, said, bodies = 1.8e9, {}, {}
+    rng = np.random.default_rng(1)
+    for k in range(int(120.0 * FPS)):
+        t = k / FPS
+        if not 90.0 <= t < 100.0:
+            dz = 2.0 + 0.05 * math.sin(2 * math.pi * t / 8.0)
+            off = np.array([0.02, -0.01, dz]) + rng.normal(0.0, 0.002, 3)
+            setdown.track(ConeState(t0 + t, k, "A", off, np.eye(3) * 1e-6, "fused", 1.0), t0 + t)
+        if k % FPS == 0:
+            bodies[round(t)], _ = setdown.step(t0 + t)
+            said[round(t)] = setdown.words(t0 + t)
+    assert bodies[89]["window"] is not None, said[89]  # 5 cm of heave: quiet
+    for second in range(93, 100):
+        assert said[second] == "window: no forecast now: a cone's data broke off", said[second]
+        assert bodies[second]["window"] is None and bodies[second]["cones"] == {}
+    assert bodies[110]["window"] is not None, said[110]

@@ -837,7 +837,7 @@ class Hub:
                 out.append(state)
                 self.recorder.cone(state)
                 self._publish("cone", state.cone, cone_body(state))
-                self.setdown.track(state)
+                self.setdown.track(state, now)
         self.stats.cone_states += len(out)
         return out
 

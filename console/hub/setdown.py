@@ -22,6 +22,10 @@ from db.site import Site
 
 WINDOW_EVERY_S = 1.0  # published and recorded this often
 STRIP_STEP_S = 1.0  # the strip's predicted heave: one value a second up to the horizon
+# a monitored cone whose last tracked state is older than this (hub clock) makes no window:
+# its forecast is of a motion no longer measured (a window was announced on through 10 s of
+# a cone's silence)
+STALE_S = 2.0
 
 
 def _num(x: float) -> float | None:
@@ -37,10 +41,17 @@ class SetDown:
         self.last_s = -math.inf
         self.window: Window | None = None
         self.predicting = False
+        self.fed_s: dict[str, float] = {}  # cone -> hub time of its last tracked state
 
-    def track(self, state: ConeState) -> None:
-        """One tracked state, in time order per cone."""
+    def track(self, state: ConeState, now_s: float | None = None) -> None:
+        """One tracked state, in time order per cone; now_s the hub's clock when it came."""
         self.watch.update(state.cone, state.t_s, state.offset_m, state.quality == "derived")
+        if now_s is not None:
+            self.fed_s[state.cone] = now_s
+
+    def stale(self, now_s: float) -> bool:
+        """Whether a monitored cone has had no tracked state for STALE_S."""
+        return any(now_s - self.fed_s.get(c, now_s) > STALE_S for c in self.watch.monitored)
 
     def due(self, now_s: float) -> bool:
         return now_s - self.last_s >= WINDOW_EVERY_S
@@ -50,9 +61,12 @@ class SetDown:
         if not self.predicting:
             need = self.config.min_fit_s
             have = self.watch.history_s()
-            if have >= need:  # history enough, yet a cone's present is no wave of its fit
+            why = self.watch.withheld() if have >= need else set()
+            if "gap" in why or self.stale(now_s):
+                return "window: no forecast now: a cone's data broke off"
+            if "outside" in why:
                 return "window: no forecast now: a cone left its wave motion"
-            return f"window: learning the motion ({have:.0f} of {need:.0f} s)"
+            return f"window: learning the motion ({min(have, need):.0f} of {need:.0f} s)"
         if self.window is None:
             return no_window_words(self.config.horizon_s)
         return self.window.words(now_s)
@@ -67,7 +81,8 @@ class SetDown:
         """The `window.topside` body now, and the prediction rows to record (t_s, cone, the 18
         values of db.record.PREDICTION_COLUMNS, (window in s, for s, words))."""
         self.last_s = now_s
-        found = self.watch.window()
+        stale = self.stale(now_s)
+        found = None if stale else self.watch.window()
         self.predicting = found is not None
         self.window = found[0] if found is not None else None
         words = self.words(now_s)
@@ -77,7 +92,7 @@ class SetDown:
             None if w is None else round(w.end_s - w.start_s, 2),
             words,
         )
-        forecasts = self.watch.forecasts() or {}
+        forecasts = {} if stale else (self.watch.forecasts() or {})
         cones, rows = {}, []
         for cone, f in sorted(forecasts.items()):
             leads = np.arange(0.0, f.lead_s[-1] + 1e-9, STRIP_STEP_S)

@@ -136,6 +136,10 @@ class MotionPredictor:
         self._errors: list[np.ndarray] = []  # per grid step: (steps, 4) errors, nan unknown
         self._errors_first = 0
         self._forecast: Forecast | None = None
+        # why the latest step has no forecast: "learning" (too little history or no fit yet),
+        # "gap" (the data broke off within the shortest model's lags), "outside" (the present
+        # is no wave of the fit); "" when it has one
+        self.withheld = "learning"
         self.restarts = 0  # the history restarted after the slow motion changed its course
         self.changes = 0  # ... of those, at once: the forecasts missed (_off_course)
         # the forecasts' misses change_lead_s ahead (m), and their σ then (m), for _off_course
@@ -476,6 +480,7 @@ class MotionPredictor:
 
     def _predict(self, i: int) -> Forecast | None:
         c = self.config
+        self.withheld = "learning"
         if self._coef is None or self._slow is None:
             return None
         span = c.lags * c.lag_step
@@ -487,6 +492,7 @@ class MotionPredictor:
         slow = self._slow[:, 0][None, :] + np.outer(t - self._slow_t, self._slow[:, 1])
         w = raw - slow
         if np.any(np.abs(w[-1] - self._mean) > OUTSIDE_SIGMAS * self._fit_scale[:3]):
+            self.withheld = "outside"
             return None  # the present is no wave of this sea: a step, or the course changed
         x = self._lag_rows(w - self._mean, np.array([span - 1]))[:, :-1]
         coef = self._coef
@@ -497,9 +503,11 @@ class MotionPredictor:
             since = int(np.argmin(whole)) if not whole.all() else whole.size
             fits = [q for q in self._shorter if q <= since]
             if not fits:
+                self.withheld = "gap"
                 return None
             coef = self._shorter[max(fits)]
             x = x[:, : coef.shape[0]]
+        self.withheld = ""
         wave = (x @ coef).reshape(c.steps, 3) + self._mean
         lead = np.arange(c.steps + 1) * c.dt_s
         t_now = i * c.dt_s
@@ -723,6 +731,14 @@ class SetDownWatch:
             return None
         out = {c: self.predictors[c].forecast() for c in sorted(self.monitored)}
         return None if any(f is None for f in out.values()) else out  # type: ignore[return-value]
+
+    def withheld(self) -> set[str]:
+        """Why the monitored cones without a forecast have none (MotionPredictor.withheld)."""
+        return {
+            p.withheld
+            for c in self.monitored
+            if (p := self.predictors[c]).forecast() is None and p.withheld
+        }
 
     def history_s(self) -> float:
         """The least history of the monitored cones' predictors (0 before any)."""
