@@ -297,6 +297,30 @@ def synthetic_report(
     return lines + _other_bands(cones, ["A", "B"], limits, k_sigmas)
 
 
+def cost_lines(duration_s: float = 400.0) -> list[str]:
+    """CPU time of one cone's predictor per second of its data (15 Hz, a 1 m, 8 s sea), this
+    process alone: ours beside the regression it replaced."""
+    import time
+
+    from console.tracking.predict import MotionPredictor
+    from worker.sim.waves import WaveField, WaveSpec
+
+    t = np.arange(0.0, duration_s, 1 / 15)
+    x = WaveField(WaveSpec(hs_m=1.0, tp_s=8.0, seed=3)).displacement_m(t)
+    out = []
+    for label, config in (
+        ("burg, 120 lags (ours)", PredictorConfig()),
+        ("covariance, 16 lags (before)", PredictorConfig(method="covariance", lags=16)),
+    ):
+        p = MotionPredictor(config)
+        start = time.process_time()
+        for k in range(t.size):
+            p.update(float(t[k]), x[k])
+        ms = 1000 * (time.process_time() - start) / duration_s
+        out.append(f"cost {label}: {ms:.1f} ms CPU per second of one cone's data")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("bundles", nargs="*", type=Path)
@@ -314,7 +338,11 @@ def main(argv: list[str] | None = None) -> int:
         help="a synthetic sea of your own (repeatable), e.g. 1.2,9,43",
     )
     ap.add_argument("--render", type=Path, metavar="DIR", help="render and replay RENDERED")
+    ap.add_argument("--cost", action="store_true", help="the predictor's CPU time, then exit")
     args = ap.parse_args(argv)
+    if args.cost:
+        print("\n".join(cost_lines()))
+        return 0
     if args.render:
         for folder in render(args.render):
             print(folder)
