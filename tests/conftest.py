@@ -62,11 +62,16 @@ def sim_session(tmp_path_factory) -> Path:
             with closing(sqlite3.connect(f"file:{store}?mode=ro", uri=True)) as db:
                 try:
                     rows = db.execute("select count(*) from cone_offsets").fetchone()[0]
+                    sql = "select count(*) from cone_offsets where quality = 'fused'"
+                    fused = db.execute(sql).fetchone()[0]
                     sql = "select count(distinct camera) from pair_measurements"
                     n_cams = db.execute(sql).fetchone()[0]
                 except sqlite3.Error:  # the hub is still making its tables
                     continue
-            if rows >= 4 * 40 and n_cams == 4:  # 4 cones, 40 epochs at 10 fps
+            # 4 cones, 40 epochs at 10 fps, and cones A and D fused (both their cameras) in
+            # 40 each: on a loaded box the drones' workers start late, and a session of one
+            # camera per cone scores its depth bias on the moving topside as a frame of lag
+            if rows >= 4 * 40 and n_cams == 4 and fused >= 2 * 40:
                 break
     finally:
         codes = procs.stop()
