@@ -283,8 +283,8 @@ class MotionPredictor:
         return True
 
     def _autoregressive(self, w: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
-        """Per axis, an AR model of order lags fitted by Burg's method to the newest unbroken
-        stretch of the wave part, iterated to every step ahead and written as the regression's
+        """Per axis, an AR model of order lags fitted by Burg's method to the wave part's
+        unbroken stretches together, iterated to every step ahead and written as the regression's
         coefficients (each axis from its own lags); the prior σ per step from the model's
         innovation variance and impulse response. Burg's estimate resolves the narrow peak of a
         sea from a few minutes of data where the sample covariances (Yule-Walker) smear it: on
