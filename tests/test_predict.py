@@ -353,3 +353,19 @@ def test_the_first_forecasts_band_allows_for_a_model_fitted_to_a_minute():
             inside.append(np.abs(x[k] - off) <= 2 * sig)
     assert len(inside) > 300
     assert np.mean(inside) >= 0.85, np.mean(inside)
+
+
+def test_topside_predict_refuses_an_offset_no_tracker_gives(tmp_path):
+    """1e300 m ran the σ to overflow and wrote 1e300 forecasts: now one line names the row."""
+    path = tmp_path / "cones.csv"
+    path.write_text(
+        "t_s,frame,cone,dx_m,dy_m,dz_m,quality\n0.0,0,A,0.1,0.0,2.0,fused\n"
+        "0.1,1,A,0.1,1e300,2.0,fused\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-m", "console.cli", "predict", str(path), "--out", str(tmp_path / "p")],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode != 0 and not (tmp_path / "p").exists()
+    assert f"{path}:3: dy_m 1e300 is beyond ±1000 m" in r.stderr, r.stderr

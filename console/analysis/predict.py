@@ -22,6 +22,7 @@ from console.tracking.predict import (
 from db.errors import TopsideError
 
 NEEDED = ("t_s", "frame", "cone", "dx_m", "dy_m", "dz_m", "quality")
+MAX_OFFSET_M = 1000.0  # farther is no offset a tracker gives (1e300 ran the σ to overflow)
 PRED_COLUMNS = (
     "t_s",
     "frame",
@@ -56,6 +57,13 @@ def read_cones(path: Path) -> list[dict]:
                 except ValueError:
                     text = f"{path}:{line}: not a number in t_s, dx_m, dy_m or dz_m"
                     raise PredictError(text) from None
+                far = np.abs(row["_v"]) > MAX_OFFSET_M  # nan compares False: a gap, kept
+                if far.any():
+                    name = NEEDED[3 + int(np.argmax(far))]
+                    raise PredictError(
+                        f"{path}:{line}: {name} {row[name]} is beyond ±{MAX_OFFSET_M:g} m: "
+                        "not a cone's offset from its bucket"
+                    )
                 rows.append(row)
     except OSError as exc:
         raise PredictError(f"{path}: cannot read: {exc.strerror}") from None
