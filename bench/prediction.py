@@ -27,7 +27,7 @@ from console.tracking.predict import REPORT_HORIZONS_S, Limits, PredictorConfig,
 from db.site import DEFAULT_HEAVE_SPEED_LIMIT_MPS, DEFAULT_WINDOW_MIN_S
 from db.sitefile import parse_site
 
-WARM_S = 60.0  # the predictor's first forecast: min_fit_s
+WARM_S = 60.0  # the predictor's first forecast (min_fit_s): scored from here (--score-from)
 CV_SPAN_S = 0.2  # constant velocity: the tracked offsets' velocity over the last 0.2 s
 AHEAD_S = 3.0  # windows count when announced at least this far ahead
 
@@ -247,8 +247,9 @@ RENDERED = (
 HOLD_S = 200.0
 
 
-def render(out_dir: Path) -> list[Path]:
-    """Renders RENDERED into out_dir and replays each (tracked cones to BUNDLE/cones.csv)."""
+def render(out_dir: Path, hold_s: float = HOLD_S, which: list[int] | None = None) -> list[Path]:
+    """Renders RENDERED (those of which) into out_dir, each sea held hold_s, and replays each
+    (tracked cones to BUNDLE/cones.csv)."""
     import subprocess
     from dataclasses import replace as with_
 
@@ -257,15 +258,19 @@ def render(out_dir: Path) -> list[Path]:
     from worker.sim.waves import WaveSpec
 
     done = []
-    for base, hs, tp, wseed in RENDERED:
-        name = f"{base}-hs{hs}-tp{tp:g}-w{wseed}"
+    for j, (base, hs, tp, wseed) in enumerate(RENDERED):
+        if which is not None and j not in which:
+            continue
+        name = f"{base}-hs{hs}-tp{tp:g}-w{wseed}" + ("" if hold_s == HOLD_S else f"-{hold_s:g}s")
         waves = WaveSpec(hs_m=hs, tp_s=tp, seed=wseed)
-        SCENARIOS[name] = with_(SCENARIOS[base], name=name, waves=waves, hold_s=HOLD_S)
+        SCENARIOS[name] = with_(SCENARIOS[base], name=name, waves=waves, hold_s=hold_s)
         folder = out_dir / name
         if not (folder / "bundle.json").exists():
             render_bundle(name, folder, camera="small", fps=15.0)
         if not (folder / "cones.csv").exists():
-            cmd = ["topside", "replay", str(folder), "--out", str(folder / "cones.csv")]
+            # this interpreter's topside (the venv's, where `topside` may not be on PATH)
+            cmd = [sys.executable, "-m", "console.cli", "replay", str(folder)]
+            cmd += ["--out", str(folder / "cones.csv")]
             subprocess.run([*cmd, "--track", "--cones"], check=True)
         done.append(folder)
     return done
@@ -322,6 +327,7 @@ def cost_lines(duration_s: float = 400.0) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    global WARM_S
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("bundles", nargs="*", type=Path)
     ap.add_argument("--synthetic", action="store_true")
@@ -338,13 +344,28 @@ def main(argv: list[str] | None = None) -> int:
         help="a synthetic sea of your own (repeatable), e.g. 1.2,9,43",
     )
     ap.add_argument("--render", type=Path, metavar="DIR", help="render and replay RENDERED")
+    ap.add_argument(
+        "--hold", type=float, default=HOLD_S, help="--render: how long each sea is held (s)"
+    )
+    ap.add_argument(
+        "--only", help="--render: which of RENDERED, e.g. 0,4 (default all)", default=None
+    )
+    ap.add_argument(
+        "--score-from",
+        type=float,
+        default=WARM_S,
+        metavar="S",
+        help="score the forecasts made from S s on (default: the first forecast)",
+    )
     ap.add_argument("--cost", action="store_true", help="the predictor's CPU time, then exit")
     args = ap.parse_args(argv)
+    WARM_S = max(args.score_from, WARM_S)
     if args.cost:
         print("\n".join(cost_lines()))
         return 0
     if args.render:
-        for folder in render(args.render):
+        which = [int(x) for x in args.only.split(",")] if args.only else None
+        for folder in render(args.render, args.hold, which):
             print(folder)
         return 0
     c = PredictorConfig()

@@ -1,13 +1,12 @@
 """The next seconds of each cone's wave-driven relative motion, and the next quiet window for
-set-down (issue 21). Pure numpy, no I/O: `topside predict` and (later) the hub run the same code.
+set-down (issue 21). Pure numpy, no I/O: `topside predict` and the hub run the same code.
 
 Each cone's offsets are resampled to RATE_HZ. The slow part is a straight line fitted to the last
-slow_s; the waves are the rest, predicted by a direct multi-horizon linear regression: the wave
-part at every step up to horizon_s ahead from the last `lags` samples of all three axes (heave and
-the horizontal motion are the same waves a quarter period apart, so each tells the other's phase),
-one ridge least squares with a matrix right-hand side over the last fit_s, refitted every refit_s.
-σ per step ahead is the RMS of this predictor's own errors, scored as the outcomes arrive: out of
-sample by construction, so the band widens with the sea and with the horizon.
+slow_s; the waves are the rest, predicted per axis by an autoregressive model fitted by Burg's
+method to the last fit_s (ten minutes of a hold; a crane move restarts the history), refitted
+every refit_s and iterated to every step up to horizon_s ahead. σ per step ahead is the RMS of
+this predictor's own errors, scored as the outcomes arrive (out of sample by construction), the
+model's own h-step error its prior: the band widens with the sea and with the horizon.
 """
 
 from __future__ import annotations
@@ -40,10 +39,13 @@ class PredictorConfig:
     horizon_s: float = 20.0
     lags: int = 120  # samples of history per axis, lag_step apart: the last 30 s (AR order)
     lag_step: int = 1
-    fit_s: float = 180.0  # the regression's data: the last three minutes
+    # the model's data: the last ten minutes (a hold above the jacket lasts that long; a crane
+    # move restarts it). A 120-order model from three minutes erred 0.21-0.34 of the motion's
+    # RMS 2 s ahead on six seas, from ten minutes 0.15-0.29 (the 30 s bound: 0.08-0.28)
+    fit_s: float = 600.0
     min_fit_s: float = 60.0  # no forecast before this much history
     refit_s: float = 5.0
-    slow_s: float = 180.0  # a straight line over the whole fit: waves of 24 s barely tilt it
+    slow_s: float = 600.0  # a straight line over the whole fit: waves of 24 s barely tilt it
     # ... unless a line over the last recent_s parts from it by more than part_sigmas of the
     # waves' scatter about it (over independent spans of wave_group_s) and part_floor_m: the
     # crane moved and stopped, and the history restarts (MotionPredictor._moved)
