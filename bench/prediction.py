@@ -30,6 +30,7 @@ from db.sitefile import parse_site
 WARM_S = 60.0  # the predictor's first forecast (min_fit_s): scored from here (--score-from)
 CV_SPAN_S = 0.2  # constant velocity: the tracked offsets' velocity over the last 0.2 s
 AHEAD_S = 3.0  # windows count when announced at least this far ahead
+TOLERANCE_M: float | None = None  # --tolerance: every cone's, instead of the site file's
 
 
 def _series(rows: list[dict], cone: str, keys: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -182,8 +183,14 @@ def windows_table(cones: list[dict], preds: list[dict], monitored: list[str], li
 
 def _limits(site_path: Path, cones: list[str]) -> Limits:
     if site_path.exists():
-        return Limits.of_site(parse_site(site_path, check_files=False))
-    return Limits({c: 0.150 for c in cones}, DEFAULT_HEAVE_SPEED_LIMIT_MPS, DEFAULT_WINDOW_MIN_S)
+        limits = Limits.of_site(parse_site(site_path, check_files=False))
+    else:
+        limits = Limits(
+            {c: 0.150 for c in cones}, DEFAULT_HEAVE_SPEED_LIMIT_MPS, DEFAULT_WINDOW_MIN_S
+        )
+    if TOLERANCE_M is not None:
+        limits = replace(limits, tolerance_m=dict.fromkeys(limits.tolerance_m, TOLERANCE_M))
+    return limits
 
 
 def _read(path: Path) -> list[dict]:
@@ -294,7 +301,7 @@ def synthetic_report(
          "dx_m": f"{xi[0]:.6f}", "dy_m": f"{xi[1]:.6f}", "dz_m": f"{xi[2]:.6f}"}
         for k, (ti, xi) in enumerate(zip(t, x, strict=True)) for c in ("A", "B")
     ]  # fmt: skip
-    limits = Limits({"A": 0.150, "B": 0.150})
+    limits = _limits(Path("/nonexistent"), ["A", "B"])
     preds = list(predict_rows(_feed(cones), limits, PredictorConfig()))
     name = f"sea Hs {hs_m} m Tp {tp_s} s seed {seed} (sim truth + 3 mm noise, not tracked)"
     lines = errors_table(name, cones, preds, ["A", "B"], linear_bound(field, PredictorConfig()))
@@ -327,7 +334,7 @@ def cost_lines(duration_s: float = 400.0) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    global WARM_S
+    global WARM_S, TOLERANCE_M
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("bundles", nargs="*", type=Path)
     ap.add_argument("--synthetic", action="store_true")
@@ -351,6 +358,12 @@ def main(argv: list[str] | None = None) -> int:
         "--only", help="--render: which of RENDERED, e.g. 0,4 (default all)", default=None
     )
     ap.add_argument(
+        "--tolerance",
+        type=float,
+        metavar="M",
+        help="every cone's horizontal tolerance for the windows (default: the site file's)",
+    )
+    ap.add_argument(
         "--score-from",
         type=float,
         default=WARM_S,
@@ -360,6 +373,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cost", action="store_true", help="the predictor's CPU time, then exit")
     args = ap.parse_args(argv)
     WARM_S = max(args.score_from, WARM_S)
+    TOLERANCE_M = args.tolerance
     if args.cost:
         print("\n".join(cost_lines()))
         return 0

@@ -135,8 +135,12 @@ class MotionPredictor:
         self._next_fit = 0
         # grid index -> (predicted (steps, 4), the scales then (steps, 4): _scales)
         self._made: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._errors: list[np.ndarray] = []  # per grid step: (steps, 4) errors, nan unknown
-        self._errors_first = 0
+        # per grid step of the last sigma_s: (steps, 4) errors, nan unknown; and their running
+        # sums of squares and counts (_sigma reads them every step)
+        self._errors: deque[np.ndarray] = deque(maxlen=max(1, round(c.sigma_s * c.rate_hz)))
+        self._error_sq = np.zeros((c.steps, 4))
+        self._error_count = np.zeros((c.steps, 4))
+        self._summed = 0  # rows added to the running sums since they were last summed afresh
         self._forecast: Forecast | None = None
         # why the latest step has no forecast: "learning" (too little history or no fit yet),
         # "gap" (the data broke off within the shortest model's lags), "outside" (the present
@@ -160,7 +164,6 @@ class MotionPredictor:
         if self._last is None:
             k = math.ceil(t_s * c.rate_hz - 1e-9)
             self._first = k
-            self._errors_first = k
             self._last = (t_s, v)
             if abs(k * c.dt_s - t_s) < 1e-9:
                 self._append(v)
@@ -205,11 +208,6 @@ class MotionPredictor:
             cut = len(self._values) - self._keep
             del self._values[:cut]
             self._first += cut
-        keep_err = round(c.sigma_s * c.rate_hz)
-        if len(self._errors) > 2 * keep_err:
-            cut = len(self._errors) - keep_err
-            del self._errors[:cut]
-            self._errors_first += cut
 
     def _array(self, start: int, stop: int) -> np.ndarray:
         """Grid values of absolute indices [start, stop) as (n, 3)."""
@@ -237,7 +235,7 @@ class MotionPredictor:
             made = self._made.get(i - 1 - k)
             if made is not None:
                 row[k - 1, 3] = (heave - made[0][k - 1, 3]) / made[1][k - 1, 3]
-        self._errors.append(row)  # in units of the local wave RMS when each forecast was made
+        self._add_errors(row)  # in units of the local wave RMS when each forecast was made
         self._made.pop(i - n - 1, None)
 
     def _lag_rows(self, w: np.ndarray, rows: np.ndarray) -> np.ndarray:
@@ -446,16 +444,33 @@ class MotionPredictor:
         sol, *_ = np.linalg.lstsq(A, vv[good], rcond=None)  # (2, 3)
         return sol.T.copy()
 
+    def _add_errors(self, row: np.ndarray) -> None:
+        """One grid step's scored errors into the window of the last sigma_s and its sums (once
+        a window, summed afresh: no rounding creeps in)."""
+        if len(self._errors) == self._errors.maxlen:
+            old = self._errors[0]
+            known = np.isfinite(old)
+            self._error_sq -= np.where(known, old, 0.0) ** 2
+            self._error_count -= known
+        self._errors.append(row)
+        known = np.isfinite(row)
+        self._error_sq += np.where(known, row, 0.0) ** 2
+        self._error_count += known
+        self._summed += 1
+        if self._summed >= (self._errors.maxlen or 1):
+            errs = np.array(self._errors)
+            known = np.isfinite(errs)
+            self._error_sq = (np.where(known, errs, 0.0) ** 2).sum(axis=0)
+            self._error_count = known.sum(axis=0).astype(np.float64)
+            self._summed = 0
+
     def _sigma(self) -> np.ndarray:
         """(steps, 4) σ: the scored errors of the last sigma_s, with the fit's residual as prior."""
         c = self.config
-        n = round(c.sigma_s * c.rate_hz)
-        errs = np.array(self._errors[-n:])  # (m, steps, 4)
-        count = np.isfinite(errs).sum(axis=0)
-        sq = np.nansum(errs**2, axis=0)
         prior = self._prior if self._prior is not None else np.zeros((c.steps, 4))
         w = c.prior_weight
-        return np.sqrt((sq + w * prior**2) / (count + w))
+        sq = np.maximum(self._error_sq, 0.0)  # a difference of sums can round below 0
+        return np.sqrt((sq + w * prior**2) / (self._error_count + w))
 
     def _scales(self, i: int) -> np.ndarray:
         """(steps, 4) the scale σ is scored in and made of, per step ahead: the local wave RMS
@@ -593,17 +608,18 @@ def ar_ahead(a: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
     the last p values, newest first (forecast_s = x_recent @ gain[:, s - 1]), and the impulse
     response psi_0 .. psi_(steps-1) (the s-step error variance is var_e * sum psi_j^2, j < s)."""
     p = a.size
-    state = np.eye(p)  # rows: x_t, x_(t-1), ... as combinations of the known values
-    gain = np.empty((p, steps))
+    # row m: x_(t - p + 1 + m) as a combination of the known values (newest first); the first
+    # p rows are those values themselves, each later one the model applied to the p before it
+    rows = np.zeros((p + steps, p))
+    rows[np.arange(p), np.arange(p)[::-1]] = 1.0
+    back = a[::-1]  # a_p .. a_1: the oldest of the p rows first
     psi = np.zeros(steps + p)
     psi[p] = 1.0
     for s in range(steps):
-        new = a @ state
-        gain[:, s] = new
-        state = np.vstack([new[None, :], state[:-1]])
+        rows[p + s] = back @ rows[s : p + s]
         if s + 1 < steps:
             psi[p + s + 1] = a @ psi[p + s : s : -1]
-    return gain, psi[p:]
+    return rows[p:].T.copy(), psi[p:]
 
 
 # -------------------------------------------------------------------- windows
