@@ -40,7 +40,7 @@ class PredictorConfig:
     lags: int = 120  # samples of history per axis, lag_step apart: the last 30 s (AR order)
     lag_step: int = 1
     # the model's data: the last ten minutes (a hold above the jacket lasts that long; a crane
-    # move restarts it). A 120-order model from three minutes erred 0.21-0.34 of the motion's
+    # move restarts it). A 120-order model from three minutes erred 0.18-0.32 of the motion's
     # RMS 2 s ahead on six seas, from ten minutes 0.15-0.29 (the 30 s bound: 0.08-0.28)
     fit_s: float = 600.0
     min_fit_s: float = 60.0  # no forecast before this much history
