@@ -291,3 +291,29 @@ def test_a_cone_gone_silent_makes_no_window_from_its_old_forecast(tmp_path):
         assert said[second] == "window: no forecast now: a cone's data broke off", said[second]
         assert bodies[second]["window"] is None and bodies[second]["cones"] == {}
     assert bodies[110]["window"] is not None, said[110]
+
+
+def test_once_every_cone_is_in_its_bucket_no_window_is_waited_for(tmp_path):
+    """A heave 2 m over the bucket, then the cone lowered into it (clearance below 0) and
+    held there: the landed demo's line read 'a cone left its wave motion'. Now it says that no
+    window is needed, and the lowering's line before the entry is the predictor's own."""
+    ports = {"p1": free_port(), "p2": free_port(), "hub": free_port()}
+    path = tmp_path / "site.toml"
+    path.write_text(SITE.format(**ports))
+    setdown = SetDown(parse_site(path, check_files=False))
+    s_m = 1.0  # the cone's conical part: entered once dz is below it
+    t0, said = 1.8e9, {}
+    rng = np.random.default_rng(4)
+    for k in range(int(130.0 * FPS)):
+        t = k / FPS
+        dz = 2.0 + 0.1 * math.sin(2 * math.pi * t / 8.0) - min(max(t - 90.0, 0.0) * 0.1, 1.5)
+        off = np.array([0.02, -0.01, dz]) + rng.normal(0.0, 0.002, 3)
+        setdown.track(ConeState(t0 + t, k, "A", off, np.eye(3) * 1e-6, "fused", s_m), t0 + t)
+        if k % FPS == 0:
+            setdown.step(t0 + t)
+            said[round(t)] = setdown.words(t0 + t)
+    entered = [t for t in said if 2.0 + 0.1 - min(max(t - 90.0, 0.0) * 0.1, 1.5) < s_m - 0.1]
+    assert entered and min(entered) > 90
+    assert "every cone is in its bucket" not in said[85], said[85]
+    for t in entered:
+        assert said[t] == "window: none needed: every cone is in its bucket", (t, said[t])

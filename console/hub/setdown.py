@@ -42,10 +42,13 @@ class SetDown:
         self.window: Window | None = None
         self.predicting = False
         self.fed_s: dict[str, float] = {}  # cone -> hub time of its last tracked state
+        self.entered: dict[str, bool] = {}  # measured cone -> its tip in the bucket, last said
 
     def track(self, state: ConeState, now_s: float | None = None) -> None:
         """One tracked state, in time order per cone; now_s the hub's clock when it came."""
         self.watch.update(state.cone, state.t_s, state.offset_m, state.quality == "derived")
+        if state.quality != "derived":
+            self.entered[state.cone] = state.entered
         if now_s is not None:
             self.fed_s[state.cone] = now_s
 
@@ -56,8 +59,17 @@ class SetDown:
     def due(self, now_s: float) -> bool:
         return now_s - self.last_s >= WINDOW_EVERY_S
 
+    def landed(self) -> bool:
+        """Whether every monitored cone's tip is in its bucket (clearance down to 0)."""
+        monitored = self.watch.monitored
+        return bool(monitored) and all(self.entered.get(c, False) for c in monitored)
+
     def words(self, now_s: float) -> str:
-        """What the console shows: the window, none foreseen, or the history still wanted."""
+        """What the console shows: the window, none foreseen, or the history still wanted;
+        once every monitored cone has entered its bucket, that no window is waited for (the
+        demo's landed topside read 'a cone left its wave motion')."""
+        if self.landed():
+            return "window: none needed: every cone is in its bucket"
         if not self.predicting:
             need = self.config.min_fit_s
             have = self.watch.history_s()
