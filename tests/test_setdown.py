@@ -296,7 +296,8 @@ def test_a_cone_gone_silent_makes_no_window_from_its_old_forecast(tmp_path):
 def test_once_every_cone_is_in_its_bucket_no_window_is_waited_for(tmp_path):
     """A heave 2 m over the bucket, then the cone lowered into it (clearance below 0) and
     held there: the landed demo's line read 'a cone left its wave motion'. Now it says that no
-    window is needed, and the lowering's line before the entry is the predictor's own."""
+    window is needed, and the lowering's line before the entry is the predictor's own; once its
+    data stop, that they did."""
     ports = {"p1": free_port(), "p2": free_port(), "hub": free_port()}
     path = tmp_path / "site.toml"
     path.write_text(SITE.format(**ports))
@@ -317,3 +318,5 @@ def test_once_every_cone_is_in_its_bucket_no_window_is_waited_for(tmp_path):
     assert "every cone is in its bucket" not in said[85], said[85]
     for t in entered:
         assert said[t] == "window: none needed: every cone is in its bucket", (t, said[t])
+    setdown.step(t0 + 134.0)  # then its data stop: its last word is not enough
+    assert setdown.words(t0 + 134.0) == "window: no forecast now: a cone's data broke off"

@@ -68,7 +68,7 @@ class SetDown:
         """What the console shows: the window, none foreseen, or the history still wanted;
         once every monitored cone has entered its bucket, that no window is waited for (the
         demo's landed topside read 'a cone left its wave motion')."""
-        if self.landed():
+        if self.landed() and not self.stale(now_s):  # a silent cone's last word is not enough
             return "window: none needed: every cone is in its bucket"
         if not self.predicting:
             need = self.config.min_fit_s
