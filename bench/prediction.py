@@ -181,8 +181,8 @@ def windows_table(cones: list[dict], preds: list[dict], monitored: list[str], li
     return len(judged), sum(judged), len(eligible), hit
 
 
-def _limits(site_path: Path, cones: list[str]) -> Limits:
-    if site_path.exists():
+def _limits(site_path: Path | None, cones: list[str]) -> Limits:
+    if site_path is not None and site_path.exists():
         limits = Limits.of_site(parse_site(site_path, check_files=False))
     else:
         limits = Limits(
@@ -301,7 +301,7 @@ def synthetic_report(
          "dx_m": f"{xi[0]:.6f}", "dy_m": f"{xi[1]:.6f}", "dz_m": f"{xi[2]:.6f}"}
         for k, (ti, xi) in enumerate(zip(t, x, strict=True)) for c in ("A", "B")
     ]  # fmt: skip
-    limits = _limits(Path("/nonexistent"), ["A", "B"])
+    limits = _limits(None, ["A", "B"])
     preds = list(predict_rows(_feed(cones), limits, PredictorConfig()))
     name = f"sea Hs {hs_m} m Tp {tp_s} s seed {seed} (sim truth + 3 mm noise, not tracked)"
     lines = errors_table(name, cones, preds, ["A", "B"], linear_bound(field, PredictorConfig()))
