@@ -318,5 +318,13 @@ def test_once_every_cone_is_in_its_bucket_no_window_is_waited_for(tmp_path):
     assert "every cone is in its bucket" not in said[85], said[85]
     for t in entered:
         assert said[t] == "window: none needed: every cone is in its bucket", (t, said[t])
-    setdown.step(t0 + 134.0)  # then its data stop: its last word is not enough
+    # its newest state arrives late (a loaded box: 1.5 s old), then its data stop: its last
+    # word is not enough
+    late = np.array([0.02, -0.01, 0.4])
+    setdown.track(
+        ConeState(t0 + 130.0, 1300, "A", late, np.eye(3) * 1e-6, "fused", s_m), t0 + 131.5
+    )
+    setdown.step(t0 + 131.5)
+    assert "every cone is in its bucket" not in setdown.words(t0 + 131.5)
+    setdown.step(t0 + 134.0)
     assert setdown.words(t0 + 134.0) == "window: no forecast now: a cone's data broke off"

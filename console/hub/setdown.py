@@ -26,6 +26,10 @@ STRIP_STEP_S = 1.0  # the strip's predicted heave: one value a second up to the 
 # its forecast is of a motion no longer measured (a window was announced on through 10 s of
 # a cone's silence)
 STALE_S = 2.0
+# ... and "every cone is in its bucket" is said only of cones whose newest tracked state is
+# younger than this (capture time): the console's STALE (console/tui/present.py
+# STALE_SHOWN_S). On a loaded box the demo said it under four cone panels reading STALE.
+LANDED_FRESH_S = 1.0
 
 
 def _num(x: float) -> float | None:
@@ -42,13 +46,14 @@ class SetDown:
         self.window: Window | None = None
         self.predicting = False
         self.fed_s: dict[str, float] = {}  # cone -> hub time of its last tracked state
-        self.entered: dict[str, bool] = {}  # measured cone -> its tip in the bucket, last said
+        # measured cone -> (its newest state's capture time, its tip in the bucket then)
+        self.entered: dict[str, tuple[float, bool]] = {}
 
     def track(self, state: ConeState, now_s: float | None = None) -> None:
         """One tracked state, in time order per cone; now_s the hub's clock when it came."""
         self.watch.update(state.cone, state.t_s, state.offset_m, state.quality == "derived")
         if state.quality != "derived":
-            self.entered[state.cone] = state.entered
+            self.entered[state.cone] = (state.t_s, state.entered)
         if now_s is not None:
             self.fed_s[state.cone] = now_s
 
@@ -59,16 +64,22 @@ class SetDown:
     def due(self, now_s: float) -> bool:
         return now_s - self.last_s >= WINDOW_EVERY_S
 
-    def landed(self) -> bool:
-        """Whether every monitored cone's tip is in its bucket (clearance down to 0)."""
+    def landed(self, now_s: float) -> bool:
+        """Whether every monitored cone's tip is in its bucket (clearance down to 0), by a
+        tracked state younger than LANDED_FRESH_S."""
         monitored = self.watch.monitored
-        return bool(monitored) and all(self.entered.get(c, False) for c in monitored)
+
+        def fresh_in(cone: str) -> bool:
+            t_s, entered = self.entered.get(cone, (-math.inf, False))
+            return entered and now_s - t_s <= LANDED_FRESH_S
+
+        return bool(monitored) and all(fresh_in(c) for c in monitored)
 
     def words(self, now_s: float) -> str:
         """What the console shows: the window, none foreseen, or the history still wanted;
         once every monitored cone has entered its bucket, that no window is waited for (the
         demo's landed topside read 'a cone left its wave motion')."""
-        if self.landed() and not self.stale(now_s):  # a silent cone's last word is not enough
+        if self.landed(now_s):  # a silent or late cone's last word is not enough
             return "window: none needed: every cone is in its bucket"
         if not self.predicting:
             need = self.config.min_fit_s
