@@ -303,7 +303,7 @@ def test_once_every_cone_is_in_its_bucket_no_window_is_waited_for(tmp_path):
     path.write_text(SITE.format(**ports))
     setdown = SetDown(parse_site(path, check_files=False))
     s_m = 1.0  # the cone's conical part: entered once dz is below it
-    t0, said = 1.8e9, {}
+    t0, said, bodies = 1.8e9, {}, {}
     rng = np.random.default_rng(4)
     for k in range(int(130.0 * FPS)):
         t = k / FPS
@@ -311,13 +311,15 @@ def test_once_every_cone_is_in_its_bucket_no_window_is_waited_for(tmp_path):
         off = np.array([0.02, -0.01, dz]) + rng.normal(0.0, 0.002, 3)
         setdown.track(ConeState(t0 + t, k, "A", off, np.eye(3) * 1e-6, "fused", s_m), t0 + t)
         if k % FPS == 0:
-            setdown.step(t0 + t)
+            bodies[round(t)], _ = setdown.step(t0 + t)
             said[round(t)] = setdown.words(t0 + t)
     entered = [t for t in said if 2.0 + 0.1 - min(max(t - 90.0, 0.0) * 0.1, 1.5) < s_m - 0.1]
     assert entered and min(entered) > 90
     assert "every cone is in its bucket" not in said[85], said[85]
     for t in entered:
         assert said[t] == "window: none needed: every cone is in its bucket", (t, said[t])
+        assert bodies[t]["landed"] and bodies[t]["monitored"] == ["A"]  # the console checks
+    assert not bodies[85]["landed"]
     # its newest state arrives late (a loaded box: 1.5 s old), then its data stop: its last
     # word is not enough
     late = np.array([0.02, -0.01, 0.4])
@@ -328,3 +330,38 @@ def test_once_every_cone_is_in_its_bucket_no_window_is_waited_for(tmp_path):
     assert "every cone is in its bucket" not in setdown.words(t0 + 131.5)
     setdown.step(t0 + 134.0)
     assert setdown.words(t0 + 134.0) == "window: no forecast now: a cone's data broke off"
+
+
+def test_the_console_says_no_window_nor_landed_while_a_cone_it_shows_is_stale():
+    """The hub judges its cones' freshness when it publishes, once a second; on a loaded box
+    the demo's console showed four panels 'STALE, newest 1 s old' under 'every cone is in its
+    bucket'. The console checks the hub's monitored cones by its own clock."""
+    now = 1.8e9
+    landed = {"predicting": False, "landed": True, "monitored": ["A", "B"], "window": None,
+              "words": "window: none needed: every cone is in its bucket", "cones": {}}  # fmt: skip
+    window = {"predicting": True, "landed": False, "monitored": ["A", "B"],
+              "words": "window in 7 s for 6 s", "cones": strip([0.0] * 21),
+              "window": {"start_s": now + 7.0, "end_s": now + 13.0, "open": False}}  # fmt: skip
+
+    def console(body: dict, b_age_s: float | None) -> LiveState:
+        state = window_state(now, body)
+        for cone, age in (("A", 0.2), ("B", b_age_s)):
+            if age is not None:
+                cone_body = {"t_s": now - age, "offset_m": [0.0, 0.0, 0.4], "quality": "fused"}
+                state.take(protocol.encode("cone", cone, cone_body), now)
+        return state
+
+    fresh = present.window_line(console(landed, 0.3), now + 0.1, 160)[0]
+    assert fresh == "set-down: window: none needed: every cone is in its bucket"
+    assert present.window_line(console(window, 0.3), now + 0.1, 160)[0].startswith(
+        "set-down: window in 7 s for 6 s"
+    )
+    for body in (landed, window):
+        for b_age_s in (1.5, None):  # B's data late on this console, or never heard from
+            text, style = present.window_line(console(body, b_age_s), now + 0.1, 160)
+            assert text == "set-down: window: no forecast now: a cone's data is late", text
+            assert "bold" in style
+    # a hub that names no monitored cones: the cones this console has heard from
+    old_hub = {k: v for k, v in landed.items() if k != "monitored"}
+    assert "is late" in present.window_line(console(old_hub, 1.5), now + 0.1, 160)[0]
+    assert "bucket" in present.window_line(console(old_hub, 0.3), now + 0.1, 160)[0]

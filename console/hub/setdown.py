@@ -109,6 +109,7 @@ class SetDown:
         self.predicting = found is not None
         self.window = found[0] if found is not None else None
         words = self.words(now_s)
+        landed = self.landed(now_s)
         w = self.window
         cells = (
             None if w is None else round(w.start_s - now_s, 2),
@@ -135,6 +136,8 @@ class SetDown:
             "forecast_t_s": None if found is None else found[1],
             "predicting": self.predicting,
             "words": words,
+            "landed": landed,
+            "monitored": sorted(self.watch.monitored),
             "window": None
             if w is None
             else {"start_s": w.start_s, "end_s": w.end_s, "open": w.open},

@@ -268,6 +268,17 @@ def spark(values: list[float | None], lo: float, hi: float, width: int) -> str:
     return "".join(out)
 
 
+def _late_cone(state: LiveState, body: dict, now_s: float) -> bool:
+    """Whether a cone the hub monitors (else any cone heard from) is STALE on this console."""
+    names = body.get("monitored")
+    names = names if isinstance(names, list) else list(state.cones)
+    for name in names:
+        entry = state.cones.get(name) if isinstance(name, str) else None
+        if entry is None or state.age_s(float(entry.body["t_s"]), now_s) > STALE_SHOWN_S:
+            return True
+    return False
+
+
 def window_line(state: LiveState, now_s: float, width: int) -> Line:
     """The set-down line under the cones: the next window ("window in 7 s for 6 s", "WINDOW
     NOW, 6 s left", "no window in the next 20 s", or the motion still being learned), counted
@@ -290,6 +301,11 @@ def window_line(state: LiveState, now_s: float, width: int) -> Line:
             words, style = f"WINDOW NOW, {end - hub_now:.0f} s{more} left", "bold reverse"
         elif hub_now < start:
             words = f"window in {start - hub_now:.0f} s for {end - start:.0f} s{more}"
+    if (b.get("landed") or b.get("predicting")) and _late_cone(state, b, now_s):
+        # the hub judged its cones' freshness when it spoke, up to a second ago; a cone panel
+        # that reads STALE now must not sit under "every cone is in its bucket" or a window
+        words, style = "window: no forecast now: a cone's data is late", "bold"
+        return (f"set-down: {words}", style)
     text = f"set-down: {words}"
     cones = b.get("cones") if isinstance(b.get("cones"), dict) else {}
     cones = {
