@@ -94,7 +94,8 @@ def setup(tmp_path):
     ctx = zmq.Context.instance()
     pubs = {}
     for cam, key in (("cam1", "p1"), ("cam2", "p2")):
-        s = ctx.socket(zmq.PUB)
+        s = ctx.socket(zmq.XPUB)  # a PUB that hears subscriptions: start() waits for the hub's
+        s.setsockopt(zmq.XPUB_VERBOSE, 1)  # every one, a hub started again's as well
         s.setsockopt(zmq.LINGER, 0)
         s.bind(f"tcp://127.0.0.1:{ports[key]}")
         pubs[cam] = s
@@ -116,14 +117,37 @@ def no_hub_outlives_its_test():
             p.wait(5)
 
 
-def start(site, store, publish, *extra: str) -> subprocess.Popen:
+START_S = 60.0  # a hub's start on a loaded box: imports, the store, its links
+
+
+def start(site, store, publish, *extra: str, pubs=None) -> subprocess.Popen:
     """`topside hub` as its own process, as systemd runs it (killed after the test if it is
-    still running, whatever happened)."""
+    still running, whatever happened), once it is up: with the test's publishers (XPUB, as
+    setup makes them), once its subscription reached each; else once it publishes its session.
+    (A fixed 1.5 s was not always enough on a loaded box: the first heartbeats went unheard.)"""
+    for s in (pubs or {}).values():  # what an earlier hub subscribed is not this one's
+        while s.poll(0):
+            s.recv()
     args = ["hub", "--site", str(site.path), "--db", str(store), "--publish", publish, *extra]
     hub = subprocess.Popen([*TOPSIDE, *args], stderr=subprocess.PIPE, text=True)
     STARTED.append(hub)
-    time.sleep(1.5)  # started, subscriptions reached the publishers
-    assert hub.poll() is None, hub.stderr.read()
+    deadline = time.monotonic() + START_S
+    waiting = dict(pubs or {})
+    session = None if pubs else subscriber(publish, b"session.")
+    try:
+        while waiting or session is not None:
+            assert hub.poll() is None, hub.stderr.read()
+            assert time.monotonic() < deadline, f"hub not up in {START_S:.0f} s: {list(waiting)}"
+            for cam, s in list(waiting.items()):
+                if s.poll(100) and s.recv().startswith(b"\x01health."):
+                    del waiting[cam]
+            if session is not None and session.poll(100):
+                session.recv_multipart()
+                session.close(0)
+                session = None
+    finally:
+        if session is not None:
+            session.close(0)
     return hub
 
 
@@ -174,7 +198,7 @@ def rows(store, table: str) -> list[dict]:
 
 def test_measurements_are_tracked_recorded_and_garbage_survived(setup):
     site, store, pubs, publish = setup
-    hub = start(site, store, publish)
+    hub = start(site, store, publish, pubs=pubs)
     t0 = time.time()
     for k in range(30):
         t = t0 + k / 30
@@ -216,7 +240,7 @@ def test_fuzzed_messages_and_an_oversized_one_leave_the_hub_recording(setup):
     from tests.test_protocol import multipart
 
     site, store, pubs, publish = setup
-    hub = start(site, store, publish)
+    hub = start(site, store, publish, pubs=pubs)
     garbage: list[list[bytes]] = []
 
     @settings(max_examples=150, deadline=None, database=None, derandomize=True,
@@ -269,7 +293,7 @@ def test_fuzzed_messages_and_an_oversized_one_leave_the_hub_recording(setup):
 
 def test_a_late_console_gets_the_current_state_at_once_and_the_session_resumes(setup):
     site, store, pubs, publish = setup
-    hub = start(site, store, publish)
+    hub = start(site, store, publish, pubs=pubs)
     t0 = time.time()
     for k in range(10):
         for cam in ("cam1", "cam2"):
@@ -289,7 +313,7 @@ def test_a_late_console_gets_the_current_state_at_once_and_the_session_resumes(s
     (first,) = rows(store, "sessions")
     assert first["ended_s"] is None
 
-    again = start(site, store, publish)
+    again = start(site, store, publish, pubs=pubs)
     stop(again)
     assert [s["id"] for s in rows(store, "sessions")] == [first["id"]]  # resumed
     texts = [e["text"] for e in rows(store, "events")]
@@ -320,7 +344,7 @@ def test_an_epoch_closes_once_every_live_camera_is_past_it_and_waits_for_one_beh
     behind is waited for (its frames join their epochs, none is late); one that went silent is
     not, once it is lost (no heartbeat for CAMERA_LOST_S): the epochs close without it."""
     site, store, pubs, publish = setup
-    hub = start(site, store, publish, "--latency-ms", "60000")
+    hub = start(site, store, publish, "--latency-ms", "60000", pubs=pubs)
     console = subscriber(publish, b"cone.")
     console.setsockopt(zmq.SUBSCRIBE, b"health.")
     for cam in pubs:  # as a worker does, a heartbeat before the first frame
