@@ -63,6 +63,7 @@ def test_a_worker_behind_a_lossy_radio_link_loses_nothing_across_a_cut(tmp_path)
             holes = seq_holes(s.store, cam)
             health = wait_for(lambda: (h := s.link_health()).get("missing") == 0 and h, 30)
             cone_ms = list(s.cone_latency_ms)
+            said = read_store(s.store, "select t_s, kind, text from events order by t_s")
         finally:
             codes = s.close()
     finally:
@@ -71,8 +72,9 @@ def test_a_worker_behind_a_lossy_radio_link_loses_nothing_across_a_cut(tmp_path)
     assert codes == {"hub": 0, "worker": 0}
     assert health, "the hub's health of the camera has no link figures"
     assert health["latency_ms_p50"] > 50.0  # netem's least delay: the link shows in it
-    assert health["lost_live"] > 0 and health["recovered"] == health["lost_live"]
-    assert health["gone"] == 0
+    why = f"{health}; the hub said: {[e for e in said if e[1] in ('catchup', 'camera')]}"
+    assert health["lost_live"] > 0 and health["recovered"] == health["lost_live"], why
+    assert health["gone"] == 0, why
     # The datagrams beside the link (the site's datagrams = true): some measurements came first
     # by one, and their counters show the radio's own loss (5 %)
     assert health["datagram_first"] > 0
