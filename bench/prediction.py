@@ -30,6 +30,8 @@ from db.sitefile import parse_site
 WARM_S = 60.0  # the predictor's first forecast (min_fit_s): scored from here (--score-from)
 CV_SPAN_S = 0.2  # constant velocity: the tracked offsets' velocity over the last 0.2 s
 AHEAD_S = 3.0  # windows count when announced at least this far ahead
+SAME_GAP_S = 1.0  # announcements this close in time, of starts this close, are one window
+SAME_START_S = 1.0
 TOLERANCE_M: float | None = None  # --tolerance: every cone's, instead of the site file's
 
 
@@ -169,6 +171,16 @@ def windows_table(cones: list[dict], preds: list[dict], monitored: list[str], li
             announced.append((t, t + lead))
     verdicts = [truly_quiet(a, a + limits.min_s) for _, a in announced]
     judged = [v for v in verdicts if v is not None]
+    # the same announcements as distinct windows: one announced on, frame after frame, with its
+    # start refined by under SAME_START_S, is one window, judged as last announced >= AHEAD_S
+    # ahead (what the crew acts on); a row count weighs a long-announced window more
+    last: list[tuple[float, float]] = []  # per distinct window: (made at, start), its last word
+    for made, a in announced:
+        if last and made - last[-1][0] <= SAME_GAP_S and abs(a - last[-1][1]) <= SAME_START_S:
+            last[-1] = (made, a)
+        else:
+            last.append((made, a))
+    by_window = [v for v in (truly_quiet(a, a + limits.min_s) for _, a in last) if v is not None]
     first = WARM_S + AHEAD_S
     eligible = [(s, e) for s, e in runs if s >= first]
     hit = 0
@@ -178,7 +190,7 @@ def windows_table(cones: list[dict], preds: list[dict], monitored: list[str], li
             for made, a in announced
         ):
             hit += 1
-    return len(judged), sum(judged), len(eligible), hit
+    return len(judged), sum(judged), len(eligible), hit, len(by_window), sum(by_window)
 
 
 def _limits(site_path: Path | None, cones: list[str]) -> Limits:
@@ -229,15 +241,16 @@ def bundle_report(folder: Path, k_sigmas: tuple[float, ...] = ()) -> list[str]:
 
 
 def _window_lines(cones, preds, monitored, limits) -> list[str]:
-    n_ann, n_ok, n_true, n_hit = windows_table(cones, preds, monitored, limits)
+    n_ann, n_ok, n_true, n_hit, n_win, n_win_ok = windows_table(cones, preds, monitored, limits)
     prec = f"{100 * n_ok / n_ann:.0f} %" if n_ann else "-"
+    prec_win = f"{100 * n_win_ok / n_win:.0f} %" if n_win else "-"
     rec = f"{100 * n_hit / n_true:.0f} %" if n_true else "-"
     return [
         f"  windows ({limits.k_sigma:g}σ band, tolerance {min(limits.tolerance_m.values()):.3f} m, "
         f"heave "
         f"{limits.heave_speed_mps} m/s, >= {limits.min_s:.0f} s, announced >= {AHEAD_S:.0f} s "
-        f"ahead): precision {prec} ({n_ok}/{n_ann} announcements), recall {rec} "
-        f"({n_hit}/{n_true} true windows)",
+        f"ahead): precision {prec} ({n_ok}/{n_ann} announcements; {prec_win}, {n_win_ok}/{n_win} "
+        f"distinct windows), recall {rec} ({n_hit}/{n_true} true windows)",
         "",
     ]
 

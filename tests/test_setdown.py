@@ -353,6 +353,12 @@ def test_the_console_says_no_window_nor_landed_while_a_cone_it_shows_is_stale():
 
     fresh = present.window_line(console(landed, 0.3), now + 0.1, 160)[0]
     assert fresh == "set-down: window: none needed: every cone is in its bucket"
+    # landed and predicting (cones at rest in their buckets make a window that never ends):
+    # the hub's words, not a countdown (the demo's landed topside read "WINDOW NOW, 19 s
+    # left")
+    resting = {**window, "landed": True, "words": landed["words"]}
+    text = present.window_line(console(resting, 0.3), now + 0.2, 160)[0]
+    assert text.startswith("set-down: window: none needed: every cone is in its bucket"), text
     assert present.window_line(console(window, 0.3), now + 0.1, 160)[0].startswith(
         "set-down: window in 7 s for 6 s"
     )

@@ -294,7 +294,12 @@ def window_line(state: LiveState, now_s: float, width: int) -> Line:
     hub_now = now_s - state.clock_offset_s()
     w = b.get("window")
     words, style = str(b.get("words", "")), ""
-    if b.get("predicting") and isinstance(w, dict) and _finite(w.get("start_s")):
+    if (
+        b.get("predicting")
+        and not b.get("landed")
+        and isinstance(w, dict)
+        and _finite(w.get("start_s"))
+    ):  # landed: the hub's words (the demo's landed topside read "WINDOW NOW, 19 s left")
         start, end = float(w["start_s"]), float(w["end_s"]) if _finite(w.get("end_s")) else 0.0
         more = " or more" if w.get("open") else ""
         if start <= hub_now < end:
