@@ -358,7 +358,7 @@ def test_the_console_says_no_window_nor_landed_while_a_cone_it_shows_is_stale():
     # left")
     resting = {**window, "landed": True, "words": landed["words"]}
     text = present.window_line(console(resting, 0.3), now + 0.2, 160)[0]
-    assert text.startswith("set-down: window: none needed: every cone is in its bucket"), text
+    assert text == "set-down: window: none needed: every cone is in its bucket", text  # no strip
     assert present.window_line(console(window, 0.3), now + 0.1, 160)[0].startswith(
         "set-down: window in 7 s for 6 s"
     )

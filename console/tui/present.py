@@ -312,7 +312,9 @@ def window_line(state: LiveState, now_s: float, width: int) -> Line:
         words, style = "window: no forecast now: a cone's data is late", "bold"
         return (f"set-down: {words}", style)
     text = f"set-down: {words}"
-    cones = b.get("cones") if isinstance(b.get("cones"), dict) else {}
+    # landed: no strip (beside "every cone is in its bucket" the demo drew a landing's
+    # forecast, "heave next 20 s (1.16 m)", the lowering carried on as a wave)
+    cones = b.get("cones") if isinstance(b.get("cones"), dict) and not b.get("landed") else {}
     cones = {
         c: v for c, v in cones.items() if isinstance(v, dict) and isinstance(v.get("dz_m"), list)
     }
