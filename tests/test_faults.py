@@ -129,8 +129,10 @@ def test_a_link_cut_and_restored_loses_nothing_and_shows_the_camera_lost_and_bac
     t1 = time.time()
     s.proxy.restore()
     assert first_fresh_row(s, s.PROXIED, t1) is not None, "the camera did not come back"
-    time.sleep(1.0)
-    texts = [e[3] for e in events_since(s, t0) if e[2] == s.PROXIED]
+    deadline, texts = time.monotonic() + 30.0, []
+    while time.monotonic() < deadline and f"camera {s.PROXIED} is back" not in texts:
+        time.sleep(0.2)  # the events as the hub writes them (a fixed 1 s before)
+        texts = [e[3] for e in events_since(s, t0) if e[2] == s.PROXIED]
     lost = next(i for i, t in enumerate(texts) if "no heartbeat" in t)
     assert f"camera {s.PROXIED} is back" in texts[lost:], texts
     during = sent_between(s, t0 + 0.5, t1 - 0.5, s.PROXIED)

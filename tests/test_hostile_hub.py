@@ -280,7 +280,7 @@ def test_control_requests_name_the_os_user_and_never_shelve_a_high_alarm(site, h
             time.sleep(0.1)
         unknown = f"marker-unknown.{CAMERA}.77"
         assert hub.wait("select count(*) from alarm_log where alarm = ?", 1, unknown) == 1
-        time.sleep(4.0)  # its heartbeats stop: camera-lost, a HIGH alarm
+        # its heartbeats stop: camera-lost, a HIGH alarm, waited for below
         lost = f"camera-lost.{CAMERA}"
         assert hub.wait("select count(*) from alarm_log where alarm = ?", 1, lost) == 1
         liar = {"operator": "captain@bridge"}
@@ -315,7 +315,7 @@ def test_control_with_keys_takes_requests_from_operator_keys_only(site, tmp_path
     worker = Worker(site, CAMERA, keys)
     try:
         worker.until_heard(hub)
-        time.sleep(4.0)  # heartbeats stop: camera-lost, to acknowledge
+        # its heartbeats stop: camera-lost, a HIGH alarm, waited for below
         lost = f"camera-lost.{CAMERA}"
         assert hub.wait("select count(*) from alarm_log where alarm = ?", 1, lost) == 1
         liar = {"op": "ack", "alarm": "*", "operator": "captain@bridge"}

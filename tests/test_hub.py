@@ -165,6 +165,36 @@ def subscriber(publish: str, prefix: bytes) -> zmq.Socket:
     return s
 
 
+def session_when(publish: str, test, timeout_s: float = START_S) -> dict:
+    """The first of the hub's session messages (once a second) that passes test, else the
+    last one, once timeout_s have passed: the hub's figures once it has caught up, however
+    loaded the box (a fixed wait read them before, sometimes too early)."""
+    session = subscriber(publish, b"session.")
+    deadline, body = time.monotonic() + timeout_s, {}
+    try:
+        while time.monotonic() < deadline:
+            try:
+                body = protocol.decode(session.recv_multipart()).body
+            except zmq.Again:
+                continue
+            if test(body):
+                break
+    finally:
+        session.close(0)
+    return body
+
+
+def settled():
+    """A session test: two messages in a row with the same count of messages received."""
+    seen = []
+
+    def test(body: dict) -> bool:
+        seen.append(body["received"])
+        return len(seen) >= 2 and seen[-1] == seen[-2]
+
+    return test
+
+
 def meas(cam: str, seq: int, t_s: float, offset) -> list[bytes]:
     yaw = -45.0 if cam == "cam1" else 45.0
     a = np.radians(yaw)
@@ -207,10 +237,7 @@ def test_measurements_are_tracked_recorded_and_garbage_survived(setup):
         pubs["cam1"].send_multipart([b"meas.cam1", b"\xc1 not msgpack"])
         time.sleep(1 / 60)
     pubs["cam2"].send_multipart([b"meas.cam2", msgpack.packb({"v": 7})])
-    time.sleep(1.2)
-    session = subscriber(publish, b"session.")
-    body = protocol.decode(session.recv_multipart()).body
-    session.close(0)
+    body = session_when(publish, lambda b: b["decode_errors"] >= 31)
     assert body["decode_errors"] == 31 and "schema version 7" in body["last_error"]
     stop(hub)
     pairs = rows(store, "pair_measurements")
@@ -269,11 +296,8 @@ def test_fuzzed_messages_and_an_oversized_one_leave_the_hub_recording(setup):
         pubs["cam1"].send_multipart(meas("cam1", k, t0 + k / 100, (0.1, -0.2, 1.5)))
         pubs["cam2"].send_multipart(meas("cam2", k, t0 + k / 100, (0.1, -0.2, 1.5)))
         time.sleep(0.01)
-    time.sleep(1.0)
+    body = session_when(publish, settled())  # the hub has taken all it was sent
     assert hub.poll() is None, hub.stderr.read()
-    session = subscriber(publish, b"session.")
-    body = protocol.decode(session.recv_multipart()).body
-    session.close(0)
     stop(hub)
     pairs = rows(store, "pair_measurements")
     cam1 = {p["seq"] for p in pairs if p["camera"] == "cam1"}

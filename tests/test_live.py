@@ -66,6 +66,16 @@ def spawn():
             p.wait(5)
 
 
+def wait_for_event(store: Path, text: str, timeout_s: float) -> list[str]:
+    """The events' texts once one is text (or at timeout_s)."""
+    deadline = time.monotonic() + timeout_s
+    texts: list[str] = []
+    while time.monotonic() < deadline and text not in texts:
+        texts = [e["text"] for e in sqlite_utils.Database(store)["events"].rows]
+        time.sleep(0.2)
+    return texts
+
+
 def wait_rows(store: Path, table: str, n: int, timeout_s: float = 30.0) -> int:
     deadline = time.monotonic() + timeout_s
     count = 0
@@ -126,7 +136,8 @@ def test_workers_to_hub_to_store_with_replay_values_and_a_killed_worker(bundle, 
     console.connect(publish)
     console.setsockopt(zmq.SUBSCRIBE, b"health.drone-a")
     looping = spawn("worker", "--camera", "drone-a", "--site", str(site_path), "--loop")
-    time.sleep(3.0)
+    # measuring and recorded (a fixed 3 s could pass before a loaded box's worker had started)
+    assert wait_rows(store, "pair_measurements", expected + 10, 60) >= expected + 10
     looping.kill()  # kill -9
     looping.wait(5)
     lost = None
@@ -143,7 +154,8 @@ def test_workers_to_hub_to_store_with_replay_values_and_a_killed_worker(bundle, 
     assert before > expected
 
     again = spawn("worker", "--camera", "drone-a", "--site", str(site_path), "--loop")
-    time.sleep(3.0)
+    assert wait_rows(store, "pair_measurements", before + 10, 60) >= before + 10
+    wait_for_event(store, "camera drone-a is back", 30)  # its heartbeat taken
     assert stop(again) == 0
     console.close(0)
     assert stop(hub) == 0, hub.stderr.read()
