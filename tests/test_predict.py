@@ -19,8 +19,10 @@ from console.tracking.predict import (
     ar_ahead,
     burg,
     first_run,
+    inside,
     next_window,
     quiet_mask,
+    within,
 )
 
 FPS = 15.0
@@ -300,6 +302,30 @@ def _run(t, x, config=None):
         if p.forecast() is not None:
             out.append((float(t[k]), p.forecast()))
     return out
+
+
+def test_the_step_down_test_of_the_poles_agrees_with_their_roots():
+    """within (Schur-Cohn, O(p^2)) says what np.roots says of whether every pole is inside a
+    radius, on models of order 1 to 130 with poles on both sides of it; inside leaves a model
+    with its poles inside alone and pulls one with a pole outside to the radius."""
+    rng = np.random.default_rng(5)
+    checked = 0
+    for _ in range(120):
+        p = int(rng.integers(1, 131))
+        r = rng.uniform(0.3, 1.1, p // 2)
+        poles = r * np.exp(1j * rng.uniform(0.0, np.pi, p // 2))
+        poles = np.concatenate([poles, poles.conj(), rng.uniform(-1.05, 1.05, p % 2)])
+        a = -np.real(np.poly(poles))[1:]
+        biggest = float(np.abs(np.roots(np.concatenate([[1.0], -a]))).max())
+        for radius in (0.9, 0.999):
+            if abs(biggest - radius) > 1e-6:  # rounding decides nearer than that
+                assert within(a, radius) == (biggest < radius), (p, biggest, radius)
+                checked += 1
+        pulled = inside(a, 0.999)
+        after = float(np.abs(np.roots(np.concatenate([[1.0], -pulled]))).max())
+        assert after <= 0.999 + 1e-6 and (biggest > 0.999 or np.array_equal(pulled, a))
+    assert checked > 200
+    assert not within(np.array([np.nan, 0.1]), 0.999)  # not finite: np.roots decides
 
 
 def test_a_noiseless_record_keeps_its_forecast_bounded():

@@ -595,12 +595,28 @@ def inside(a: np.ndarray, radius: float = MAX_POLE_RADIUS) -> np.ndarray:
     every pole by r): a sea's motion is damped, but a nearly noiseless record (a pure
     sinusoid, or one quantised to 1 mm) puts Burg's poles on the unit circle, and rounding
     a hair outside it, where the forecast grows without bound."""
-    if a.size == 0:
+    if a.size == 0 or within(a, radius):
         return a
     biggest = float(np.abs(np.roots(np.concatenate([[1.0], -a]))).max())
     if biggest <= radius:
         return a
     return a * (radius / biggest) ** np.arange(1, a.size + 1)
+
+
+def within(a: np.ndarray, radius: float) -> bool:
+    """Whether every pole of the AR model a lies inside radius, by the step-down (Schur-Cohn)
+    recursion on the model with its poles scaled by 1/radius: Levinson's run backwards, every
+    reflection coefficient under 1 in size exactly when the poles are inside. O(p^2), and 20x
+    cheaper than np.roots at order 120, which was a third of the predictor's time. Rounding
+    that makes a coefficient not finite answers False (np.roots then decides)."""
+    b = a / radius ** np.arange(1, a.size + 1)
+    for m in range(b.size, 0, -1):
+        k = float(b[m - 1])
+        if not abs(k) < 1.0:
+            return False
+        head = b[: m - 1]
+        b = (head + k * head[::-1]) / (1.0 - k * k)
+    return True
 
 
 def ar_ahead(a: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
