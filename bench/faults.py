@@ -392,12 +392,16 @@ class RadioSession:
     def wait_for(self, test: Callable[[], object], timeout_s: float, step_s: float = 0.2):
         return Session.wait_for(self, test, timeout_s, step_s)
 
-    def link_health(self) -> dict:
-        """The hub's newest figures of the camera's link (its health sample's `link`)."""
+    def link_health(self, since_s: float = float("-inf")) -> dict:
+        """The hub's newest figures of the camera's link (its health sample's `link`), of a
+        heartbeat received after since_s: the newest may be older than what the store already
+        shows (a heartbeat that came on the new link before the measurement that showed the
+        gap: no seq missing, none lost; then the catch-up, with no heartbeat in between)."""
         rows = read_store(
             self.store,
-            "select body from health_samples where camera = ? order by rowid desc limit 1",
-            [self.CAMERA],
+            "select body from health_samples where camera = ? and received_s > ? "
+            "order by rowid desc limit 1",
+            [self.CAMERA, since_s],
         )
         return json.loads(rows[0][0]).get("link", {}) if rows else {}
 
@@ -1114,7 +1118,9 @@ def radio(
                     300.0,
                 )  # fmt: skip
                 caught = time.time() - t1 if done else None
-                after = s.link_health()
+                t2 = time.time()  # the link's figures of a heartbeat after the catch-up
+                after = s.wait_for(lambda: (h := s.link_health(t2)).get("missing") == 0 and h, 30.0)
+                after = after or s.link_health()
                 emit(f"  cut {cut_s:.0f} s: reconnect (restored -> first row captured after) "
                      f"{'-' if first is None else f'{first - t1:.2f}'} s; caught up "
                      f"{'-' if caught is None else f'{caught:.2f}'} s; missed live "

@@ -61,7 +61,11 @@ def test_a_worker_behind_a_lossy_radio_link_loses_nothing_across_a_cut(tmp_path)
                 180,
             )
             holes = seq_holes(s.store, cam)
-            health = wait_for(lambda: (h := s.link_health()).get("missing") == 0 and h, 30)
+            # the figures of a heartbeat after the catch-up: the newest before it may be one
+            # the new link brought before the gap was seen (none missing, none lost: the flake
+            # of lost_live == 0, once in 22 loaded runs)
+            t2 = time.time()
+            health = wait_for(lambda: (h := s.link_health(t2)).get("missing") == 0 and h, 30)
             cone_ms = list(s.cone_latency_ms)
             said = read_store(s.store, "select t_s, kind, text from events order by t_s")
         finally:
