@@ -101,7 +101,10 @@ def test_workers_to_hub_to_store_with_replay_values_and_a_killed_worker(bundle, 
     site = parse_site(site_path)
     store = tmp_path / "store.sqlite"
     publish = f"tcp://127.0.0.1:{free_port()}"
-    hub = spawn("hub", "--site", str(site_path), "--db", str(store), "--publish", publish)
+    # epochs wait up to 5 s for a camera behind (the default 50 ms left a loaded box's late
+    # frames recorded but untracked: 93 of 124 cone rows)
+    hub = spawn("hub", "--site", str(site_path), "--db", str(store), "--publish", publish,
+                "--latency-ms", "5000")  # fmt: skip
     time.sleep(1.0)
     cams = [c.id for c in site.cameras]
     workers = {c: spawn("worker", "--camera", c, "--site", str(site_path), "--rate", "fast")

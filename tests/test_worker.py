@@ -79,7 +79,7 @@ def stop_worker(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> tuple[int,
     t0 = time.monotonic()
     proc.send_signal(sig)
     try:
-        code = proc.wait(5)
+        code = proc.wait(30)  # how long it took is the caller's to judge (5 s: not when loaded)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -465,15 +465,21 @@ def test_a_port_held_for_a_moment_is_waited_for(bundle, tmp_path):
     busy.bind(("127.0.0.1", int(endpoint.rsplit(":", 1)[1])))
     busy.listen()
     proc = start_worker(site, "--loop")
+    said: list[str] = []
+    reader = threading.Thread(target=lambda: said.extend(proc.stderr), daemon=True)
+    reader.start()
     sub = None
     try:
-        time.sleep(2.0)
-        assert proc.poll() is None, proc.stderr.read()
+        deadline = time.monotonic() + 60.0  # its start on a loaded box (a fixed 2 s was not)
+        while not any("is taken, waiting" in line for line in said):
+            assert proc.poll() is None and time.monotonic() < deadline, "".join(said)
+            time.sleep(0.1)
         busy.close()
         sub = Subscriber(endpoint)
         sub.until(lambda: len(sub.health()) >= 2, 15, proc)
         assert stop_worker(proc)[0] == 0
-        assert "is taken, waiting" in proc.stderr.read()
+        reader.join(5)
+        assert any("bound to" in line for line in said), "".join(said)
     finally:
         busy.close()
         if proc.poll() is None:
