@@ -137,6 +137,8 @@ def test_a_link_cut_and_restored_loses_nothing_and_shows_the_camera_lost_and_bac
     assert f"camera {s.PROXIED} is back" in texts[lost:], texts
     during = sent_between(s, t0 + 0.5, t1 - 0.5, s.PROXIED)
     assert during, "the worker sent nothing while the link was cut"
+    while time.monotonic() < deadline and stored(s) < during:  # written as they come
+        time.sleep(0.2)
     assert during <= stored(s)
     arrived = read_store(
         s.store, "select min(received_s) from pair_measurements where camera = ? and t_s > ?",

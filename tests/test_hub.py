@@ -239,6 +239,9 @@ def test_measurements_are_tracked_recorded_and_garbage_survived(setup):
     pubs["cam2"].send_multipart([b"meas.cam2", msgpack.packb({"v": 7})])
     body = session_when(publish, lambda b: b["decode_errors"] >= 31)
     assert body["decode_errors"] == 31 and "schema version 7" in body["last_error"]
+    deadline = time.monotonic() + START_S  # the last epochs close after the hub's latency
+    while len(rows(store, "cone_offsets")) < 30 and time.monotonic() < deadline:
+        time.sleep(0.2)
     stop(hub)
     pairs = rows(store, "pair_measurements")
     assert len(pairs) == 60
