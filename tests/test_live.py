@@ -171,7 +171,9 @@ def test_workers_to_hub_to_store_with_replay_values_and_a_killed_worker(bundle, 
 
 
 def test_demo_headless_runs_every_part_and_leaves_nothing_behind(tmp_path):
-    r = topside("demo", "--headless", "--seconds", "12", "--out", str(tmp_path / "d"), "--json")
+    # 20 s: four sim workers open their scene in about 3 s here, but a fresh clone's CI, with
+    # another test file's processes beside it, had all four still 'opening' after 12 s
+    r = topside("demo", "--headless", "--seconds", "20", "--out", str(tmp_path / "d"), "--json")
     assert r.returncode == 0, r.stderr
     import json
 
