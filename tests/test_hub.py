@@ -22,6 +22,7 @@ from console.hub.service import Hub, closed_epochs
 from console.tracking.cones import epochs
 from console.tui.client import request
 from db.sitefile import parse_site
+from tests.test_faults import until_session
 from worker import protocol
 from worker.protocol import CAMERA_LOST_S
 
@@ -165,22 +166,15 @@ def subscriber(publish: str, prefix: bytes) -> zmq.Socket:
     return s
 
 
-def session_when(publish: str, test, timeout_s: float = START_S) -> dict:
-    """The first of the hub's session messages (once a second) that passes test, else the
-    last one, once timeout_s have passed: the hub's figures once it has caught up, however
-    loaded the box (a fixed wait read them before, sometimes too early)."""
+def session_when(publish: str, test) -> dict:
+    """The first of the hub's session messages (once a second) that passes test: its figures
+    once it has caught up, however loaded the box (a fixed wait read them sometimes too early)."""
     session = subscriber(publish, b"session.")
-    deadline, body = time.monotonic() + timeout_s, {}
     try:
-        while time.monotonic() < deadline:
-            try:
-                body = protocol.decode(session.recv_multipart()).body
-            except zmq.Again:
-                continue
-            if test(body):
-                break
+        body = until_session(session, test, START_S)
     finally:
         session.close(0)
+    assert body is not None, f"no session message passed the test in {START_S:.0f} s"
     return body
 
 

@@ -291,6 +291,10 @@ def window_line(state: LiveState, now_s: float, width: int) -> Line:
     if age > WINDOW_STALE_S:
         return (f"set-down window: no prediction from the hub for {age:.0f} s", "bold")
     b = entry.body
+    if (b.get("landed") or b.get("predicting")) and _late_cone(state, b, now_s):
+        # the hub judged its cones' freshness when it spoke, up to a second ago; a cone panel
+        # that reads STALE now must not sit under "every cone is in its bucket" or a window
+        return ("set-down: window: no forecast now: a cone's data is late", "bold")
     hub_now = now_s - state.clock_offset_s()
     w = b.get("window")
     words, style = str(b.get("words", "")), ""
@@ -306,11 +310,6 @@ def window_line(state: LiveState, now_s: float, width: int) -> Line:
             words, style = f"WINDOW NOW, {end - hub_now:.0f} s{more} left", "bold reverse"
         elif hub_now < start:
             words = f"window in {start - hub_now:.0f} s for {end - start:.0f} s{more}"
-    if (b.get("landed") or b.get("predicting")) and _late_cone(state, b, now_s):
-        # the hub judged its cones' freshness when it spoke, up to a second ago; a cone panel
-        # that reads STALE now must not sit under "every cone is in its bucket" or a window
-        words, style = "window: no forecast now: a cone's data is late", "bold"
-        return (f"set-down: {words}", style)
     text = f"set-down: {words}"
     # landed: no strip (beside "every cone is in its bucket" the demo drew a landing's
     # forecast, "heave next 20 s (1.16 m)", the lowering carried on as a wave)
