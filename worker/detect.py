@@ -27,6 +27,9 @@ class Detection:
     marker_id: int
     corners_px: np.ndarray  # (4, 2) float64, TL, TR, BR, BL
     refined: bool = False  # corners taken again from the fitted marker edges (worker.edges)
+    blurred: bool = False  # ... or, blurred past a module, from its whole pattern (patternfit)
+    edge_width_px: float = 0.0  # the refined edges' widest transition (worker.edgefit); 0 unknown
+    held: bool = False  # not detected: found where it last was by its pattern (worker.measure)
 
 
 def get_dictionary(dictionary: str | cv2.aruco.Dictionary) -> cv2.aruco.Dictionary:

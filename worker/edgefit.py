@@ -113,8 +113,12 @@ def edge_points(
     profile: np.ndarray, base: np.ndarray, normal: np.ndarray, reach_px: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Where each profile ((4m * n, steps), remap's; edge e reaching reach_px[e], (4m,)) crosses
-    its step edge, as image points (4m, n, 2), and which are kept (4m, n): enough contrast
-    (over half the edge's median) and the edge well inside the profile.
+    its step edge, as image points (4m, n, 2), which are kept (4m, n): enough contrast (over
+    half the edge's median) and the edge well inside the profile; and how wide each edge is,
+    px (4m,): the median over its profiles of one over the steepest slope of q, the profile
+    between its plateaus, over a pixel: a step box-blurred over L px gives L, a sharp one
+    1-1.5. Under a blur longer than the profile (about two modules) it reads about the
+    profile's length.
 
     The step's position from its area: with the two plateau levels of the profile (_plateaus),
     the normalised profile integrates to the distance from one end to the edge. Unlike the
@@ -125,12 +129,15 @@ def edge_points(
     half = steps // 2
     points = np.empty((edges, n, 2))
     keep = np.zeros((edges, n), dtype=np.bool_)
+    width = np.empty(edges)
     pos = np.empty(n)
+    spread = np.empty(n)
     strength = np.empty(n)
     q = np.empty(steps)
     for e in range(edges):
         reach = reach_px[e]
         step_px = 2.0 * reach / (steps - 1)
+        span = max(1, round(0.5 / step_px))  # samples either side: a slope over a pixel
         for k in range(n):
             row = profile[e * n + k]
             lo, hi, stray = _plateaus(row, ends, half)
@@ -142,13 +149,18 @@ def edge_points(
                 total += q[s]
             area = (total - 0.5 * (q[0] + q[steps - 1])) * step_px  # the trapezoid rule
             pos[k] = reach - area
+            steepest = 0.0
+            for s in range(span, steps - span):
+                steepest = max(steepest, abs(q[s + span] - q[s - span]))
+            spread[k] = 2.0 * span * step_px / max(steepest, 1e-3)
             strength[k] = abs(contrast) if stray <= MAX_STRAY else 0.0
         middle = _median(strength, np.ones(n, dtype=np.bool_))
         for k in range(n):
             keep[e, k] = strength[k] > 0.5 * middle and abs(pos[k]) < 0.8 * reach
             points[e, k, 0] = base[e, k, 0] + pos[k] * normal[e, 0]
             points[e, k, 1] = base[e, k, 1] + pos[k] * normal[e, 1]
-    return points, keep
+        width[e] = _median(spread, keep[e]) if keep[e].any() else np.nan
+    return points, keep, width
 
 
 @jit

@@ -50,19 +50,20 @@ def _distort(normalised: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndar
 
 def _corners_from_edges(
     gray: np.ndarray, c: np.ndarray, K: np.ndarray, dist: np.ndarray, reach_px: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """The corners (m, 4, 2) of m markers from their edges (reach_px per edge, (4m,)), and which
-    markers gave them (m,)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The corners (m, 4, 2) of m markers from their edges (reach_px per edge, (4m,)), which
+    markers gave them (m,), and each marker's widest edge, px (m,; edgefit.edge_points)."""
     from worker import edgefit  # numba: imported by the first refinement, not by every command
 
     m = len(c)
     map_x, map_y, base, normal = edgefit.profile_grid(c, reach_px, _ALONG, _ACROSS)
     profile = cv2.remap(gray, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    points_px, keep = edgefit.edge_points(profile, base, normal, reach_px)
+    points_px, keep, width = edgefit.edge_points(profile, base, normal, reach_px)
     points = np.zeros_like(points_px)  # lines are straight in undistorted coordinates
     points[keep] = _normalised(points_px[keep], K, dist)
     corners, ok = edgefit.fit_corners(points, keep, SAMPLES_PER_EDGE // 2, OUTLIER_FLOOR)
-    return _distort(corners.reshape(-1, 2), K, dist).reshape(m, 4, 2), ok
+    widest = np.nan_to_num(width.reshape(m, 4), nan=np.inf).max(axis=1)
+    return _distort(corners.reshape(-1, 2), K, dist).reshape(m, 4, 2), ok, widest
 
 
 def _reach_px(c: np.ndarray, module_count: int) -> np.ndarray:
@@ -89,8 +90,9 @@ def refine_many(
     module_count: int = 8,
     passes: int = 2,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The corners (m, 4, 2) of m markers refined from their four outer edges, and which were
-    (m,); a marker whose edges fail keeps its input corners. All in one set of array operations
+    """The corners (m, 4, 2) of m markers refined from their four outer edges, which were (m,),
+    and each one's widest edge transition, px (m,; 0 if never fitted): a marker whose edges
+    fail keeps its input corners. All in one set of array operations
     a pass (about the cost of one marker).
 
     module_count: modules across the marker, its bits and the black border (8 for 6x6).
@@ -107,13 +109,14 @@ def refine_many(
     side_px = np.linalg.norm(c - c[:, _NEXT], axis=2).mean(axis=1)
     limit = np.maximum(MAX_MOVE_PX, MAX_MOVE_MODULES * side_px / module_count)
     current, ok = c.copy(), np.ones(len(c), dtype=bool)
+    width = np.zeros(len(c))
     moving = ok.copy()
     for k in range(passes + EXTRA_PASSES):
         idx = np.flatnonzero(ok & moving)
         if len(idx) == 0:
             break
         edges_idx = (4 * idx[:, None] + np.arange(4)).reshape(-1)
-        found, good = _corners_from_edges(gray, current[idx], K, dist, reach[edges_idx])
+        found, good, width[idx] = _corners_from_edges(gray, current[idx], K, dist, reach[edges_idx])
         good &= np.linalg.norm(found - c[idx], axis=2).max(axis=1) <= limit[idx]
         ok[idx] = good
         step = np.linalg.norm(found - current[idx], axis=2).max(axis=1)
@@ -125,7 +128,7 @@ def refine_many(
             far = np.linalg.norm(current[idx] - c[idx], axis=2).max(axis=1) > EXTRA_PASS_FROM_PX
             moving[idx] = (step > SETTLED_PX) & far
     current[~ok] = c[~ok]
-    return current, ok
+    return current, ok, width
 
 
 def refine_corners(
@@ -138,7 +141,7 @@ def refine_corners(
 ) -> np.ndarray:
     """One marker's corners (4, 2) refined from its four outer edges (refine_many); the input
     corners if any edge fails."""
-    out, _ = refine_many(gray, corners_px, K, dist, module_count, passes)
+    out, _, _ = refine_many(gray, corners_px, K, dist, module_count, passes)
     return out[0]
 
 
@@ -153,12 +156,12 @@ def refine_detections(
     refining fails. One call for all of a frame's markers."""
     if not dets:
         return []
-    corners, refined = refine_many(
+    corners, refined, width = refine_many(
         gray, np.stack([d.corners_px for d in dets]), K, dist, module_count
     )
     return [
-        Detection(d.marker_id, c, refined=True) if ok else d
-        for d, c, ok in zip(dets, corners, refined, strict=True)
+        Detection(d.marker_id, c, refined=True, edge_width_px=float(w)) if ok else d
+        for d, c, ok, w in zip(dets, corners, refined, width, strict=True)
     ]
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from db.calibration import Calibration
 from db.site import Camera, Pair, Site
 from worker.detect import Detection, detect, make_detector, to_gray
-from worker.edges import refine_detections
+from worker.edges import MAX_MOVE_PX, refine_detections
 from worker.geometry import (
     MARKER_TO_LOCAL,
     camera_rotation,
@@ -19,6 +19,13 @@ from worker.geometry import (
     local_to_vessel,
     marker_object_points,
     marker_to_local,
+)
+from worker.patternfit import (
+    BLUR_FROM_PX,
+    PatternFit,
+    blur_estimate,
+    fit_pattern,
+    marker_template,
 )
 from worker.pose import MarkerPose, solve_pair_joint, solve_pair_separate, solve_target
 from worker.targets import pair_target_corners_m
@@ -28,7 +35,11 @@ from worker.track import TrackConfig, TrackingDetector
 # resolved with priors; thesis: each marker alone with no memory, the lower-error IPPE solution
 # taken as it comes (as the thesis's estimatePoseSingleMarkers did), for comparison only.
 METHODS = ("joint", "marker", "thesis")
-CORNERS = ("edges", "subpix")
+# edges: from the four fitted outer edges, and for a marker blurred past half a module, or
+# whose edges fail, from its whole pattern's fit (worker.patternfit), a marker hidden from the
+# detector held where it was (HOLD_S); edges-only: the edges alone (as before issue 16's blur
+# work, for comparison); subpix: ArUco's own.
+CORNERS = ("edges", "edges-only", "subpix")
 # A confident normal is trusted as the prior for this many frames.
 PRIOR_FRAMES = 30
 # The pair's joint fit lets the topside target yaw and pitch relative to the jacket target
@@ -42,6 +53,45 @@ JOINT_FREE_TILT = True
 # start from them and end within 0.03 px (tests/test_track.py); offsets within 0.13 mm on the
 # speed bench's scene. With SUBPIX corners the crops run the whole set, as the full frame does.
 EDGES_TRACKING = TrackConfig(verify_every_frames=15)
+# Markers blurred past about half a module (their edges' transitions, worker.edgefit) take their
+# corners from a fit of their whole known pattern under a fitted blur: their edge corners shift
+# by a pixel or more there.
+BLUR_FROM_MODULES = 0.5
+# How far the pattern fit may move the detector's corners: as far as the edge fit may, or under
+# a blur of up to two modules, where ArUco's corners sit 2-4 px off on 55 px markers, 0.8 of one.
+PATTERN_MOVE_MODULES = 0.8
+# A marker of a pair not detected (a cable across it, a blur the detector cannot read) but seen
+# within HOLD_S, is looked for where it last was by fitting its
+# pattern there; taken when the fit converges within the move above and the pixels correlate
+# with the blurred pattern by HOLD_MATCH or more (a correct fit under the murky scene's noise
+# and a cable: 0.8-0.99; the pattern over the backdrop beside it: below 0.5).
+HOLD_S = 2.0
+HOLD_MATCH = 0.7
+# A held marker keeps the shape it was last detected with (the fit moves, turns and scales it
+# only) and its size within this share of that detection's (at 19 m, 2 s of waves change it by
+# well under 1 %; a fit pulled by the cable had grown 3-18 %).
+HOLD_SCALE = 0.02
+
+
+HOLD_CONTRAST = 8.0  # grey levels, white over black, at the least
+# ... and it is given up at the first look where the pixels correlate less than this with the
+# pattern where it was (gone: the fit would only wander; the held fits of the murky scene end
+# at 0.71-1.0).
+HOLD_FIRST_MATCH = 0.5
+HOLD_LOOKS = 20  # at most, a descent (a sharp held marker took 18: its blur shrinks from the guess)
+
+
+def _mean_side(corners: np.ndarray) -> float:
+    return float(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1).mean())
+
+
+def _holds(fit: PatternFit | None, detected_px: np.ndarray) -> bool:
+    """Whether a held marker's fit is the marker: converged, like its pattern (HOLD_MATCH), as
+    large as when it was detected (HOLD_SCALE), white over black (HOLD_CONTRAST)."""
+    if fit is None or not fit.match >= HOLD_MATCH:  # (a flat patch's match is no number)
+        return False
+    grown = _mean_side(fit.corners_px) / _mean_side(detected_px)
+    return abs(grown - 1.0) <= HOLD_SCALE and fit.levels[1] - fit.levels[0] >= HOLD_CONTRAST
 
 
 def edge_corners(
@@ -65,6 +115,41 @@ def edge_corners(
     redone = refine_detections(gray, [again[i] for i in ids], K, dist, module_count)
     fixed = dict(zip(ids, redone, strict=True))
     return [d if d.refined else fixed.get(d.marker_id, d) for d in refined]
+
+
+def pattern_corners(
+    gray: np.ndarray,
+    found: list[Detection],
+    refined: list[Detection],
+    template,
+    module_count: int,
+) -> list[Detection]:
+    """The refined detections, each blurred past BLUR_FROM_MODULES of a module (and past
+    BLUR_FROM_PX; its edges' widest transition, worker.edgefit) or whose edges could not be
+    fitted (a cable across it, blur past the profiles) with its corners from its pattern's fit
+    instead (worker.patternfit), marked blurred; found: the detector's corners they came from,
+    which bound the move; template(id): the marker's pattern. Each fit starts from
+    blur_estimate's guess of the blur, not the blur fitted a frame before: that took a third
+    fewer steps, but the murky scene's pairs read up to 10 mm out in depth on average."""
+    out = []
+    for d0, d in zip(found, refined, strict=True):
+        c = d.corners_px
+        module = float(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1).min()) / module_count
+        gate = max(BLUR_FROM_PX, BLUR_FROM_MODULES * module)
+        if d.refined and d.edge_width_px < gate:
+            out.append(d)
+            continue
+        estimate = blur_estimate(gray, c)
+        if estimate is None:
+            out.append(d)
+            continue
+        limit = max(MAX_MOVE_PX, PATTERN_MOVE_MODULES * module)
+        fit = fit_pattern(gray, c, template(d.marker_id), estimate[1], 2.0 * limit)
+        if fit is None or np.linalg.norm(fit.corners_px - d0.corners_px, axis=1).max() > limit:
+            out.append(d)
+            continue
+        out.append(Detection(d.marker_id, fit.corners_px, True, True, d.edge_width_px))
+    return out
 
 
 @dataclass(frozen=True)
@@ -152,7 +237,7 @@ class CameraMeasurer:
         self.expected_ids |= {s.marker for s in self.singles}
         # Live workers track each marker in a crop round its last place (worker/track.py) and
         # find new ones in cheap whole-frame scans; replay detects on the whole frame.
-        config = EDGES_TRACKING if corners == "edges" else TrackConfig()
+        config = EDGES_TRACKING if corners != "subpix" else TrackConfig()
         self.tracker = (
             TrackingDetector(self.detector, self.expected_ids, config) if tracking else None
         )
@@ -160,6 +245,65 @@ class CameraMeasurer:
         self.site_ids |= {s.marker for s in site.singles}  # every id the site knows
         self.foreign_ids = self.site_ids - self.expected_ids  # other cameras' markers
         self._prior: dict[int, tuple[int, np.ndarray]] = {}  # id -> (frame, normal)
+        self._templates: dict[int, np.ndarray] = {}  # id -> its pattern (worker.patternfit)
+        # id -> (t_s it was last detected, its corners as held since, its corners then, its blur
+        # then or as held since: a PSF covariance, px^2, None if unknown)
+        self._last_seen: dict[int, tuple[float, np.ndarray, np.ndarray, np.ndarray | None]] = {}
+
+    def _template(self, marker_id: int) -> np.ndarray:
+        if marker_id not in self._templates:
+            self._templates[marker_id] = marker_template(self.detector.getDictionary(), marker_id)
+        return self._templates[marker_id]
+
+    def _held(self, gray: np.ndarray, t_s: float, present: set[int]) -> list[Detection]:
+        """The markers of pairs not detected in this frame but within HOLD_S, found again by
+        their pattern where they were last (HOLD_MATCH): one target or both (under a blur of two
+        modules ArUco loses both markers of a pair at once). A marker
+        that cannot be held is not tried again until it is detected: one fit a loss, not one a
+        frame for HOLD_S (a marker that left the view, or was painted out)."""
+        out = []
+        for pair in self.pairs:
+            jacket = any(i in present for i in pair.jacket_ids)
+            topside = any(i in present for i in pair.topside_ids)
+            if jacket and topside:  # both detected: nothing to hold
+                continue
+            missing = (() if topside else pair.topside_ids) + (() if jacket else pair.jacket_ids)
+            for i in missing:
+                last = self._last_seen.get(i)
+                if last is None or not 0.0 < t_s - last[0] <= HOLD_S:
+                    continue
+                c = last[1]
+                module = float(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1).min())
+                module /= self.module_count
+                # The blur as it was, or blur_estimate's of the patch where that is longer (the
+                # blur grew: under two modules ArUco loses the markers): the fit starts in its
+                # basin. (Where the marker has gone, the estimate reads a module or more and the
+                # first look gives it up.)
+                estimate = blur_estimate(gray, c)
+                if estimate is None and last[3] is None:
+                    continue
+                guess = last[3] if estimate is None else estimate[1]
+                if estimate is not None and last[3] is not None:
+                    longer = np.linalg.eigvalsh(last[3]).max() >= np.linalg.eigvalsh(guess).max()
+                    guess = last[3] if longer else guess
+                limit = max(MAX_MOVE_PX, PATTERN_MOVE_MODULES * module)
+                fit = fit_pattern(
+                    gray,
+                    c,
+                    self._template(i),
+                    guess,
+                    limit,
+                    rigid=True,
+                    looks=HOLD_LOOKS,
+                    first_match=HOLD_FIRST_MATCH,
+                )
+                if not _holds(fit, last[2]):
+                    # gone, or a fit that swelled over the cable: not tried again until seen
+                    del self._last_seen[i]
+                    continue
+                self._last_seen[i] = (last[0], fit.corners_px, last[2], fit.psf_cov_px2)
+                out.append(Detection(i, fit.corners_px, True, True, held=True))
+        return out
 
     def _prior_normal(self, marker_id: int, frame: int) -> np.ndarray | None:
         entry = self._prior.get(marker_id)
@@ -205,14 +349,22 @@ class CameraMeasurer:
         gray = to_gray(image, where=where)
         self.calibration.check_frame(gray, where=where)
         detections = self.tracker.detect(gray) if self.tracker else detect(self.detector, gray)
-        if self.corners == "edges":
+        if self.corners != "subpix":
             K, dist = self.calibration.K, self.calibration.dist
             mine = [d for d in detections if d.marker_id in self.expected_ids]
             refined = edge_corners(gray, mine, K, dist, self.module_count, self.tracker)
+            if self.corners == "edges":
+                refined = pattern_corners(gray, mine, refined, self._template, self.module_count)
             by_marker = iter(refined)
             detections = [
                 next(by_marker) if d.marker_id in self.expected_ids else d for d in detections
             ]
+            if self.corners == "edges":
+                for d in refined:
+                    width = d.edge_width_px  # a box blur of that length, at the least a pixel
+                    blur = np.eye(2) * max(width, 1.0) ** 2 / 12.0 if width > 0 else None
+                    self._last_seen[d.marker_id] = (t_s, d.corners_px, d.corners_px, blur)
+                detections += self._held(gray, t_s, {d.marker_id for d in refined})
         by_id: dict[int, list[Detection]] = {}
         for d in detections:
             by_id.setdefault(d.marker_id, []).append(d)
@@ -264,7 +416,11 @@ class CameraMeasurer:
             sol = solve_pair_separate(first, second, K, dist)
             joint = "-"
         refined = sum(d.refined for d in dw + ds)
+        blurred = sum(d.blurred for d in dw + ds)
+        held = sum(d.held for d in dw + ds)
         seen = f"M:{len(dw)}/{n}+{len(ds)}/{n}"
+        fitted = f" B:{blurred}" if blurred else ""  # markers fitted whole under blur
+        fitted += f" H:{held}" if held else ""  # ... of those, held where they were
         local = marker_to_local(sol.w_t_s, pair.h_m)
         cov_local = MARKER_TO_LOCAL @ sol.cov_w @ MARKER_TO_LOCAL.T
         yaw = self.camera.yaw_deg
@@ -284,7 +440,7 @@ class CameraMeasurer:
             reproj_px=sol.reproj_px,
             solution=(
                 f"J:{joint} W:{first.reason}/{first.chosen} S:{second.reason}/{second.chosen}"
-                f" E:{refined}/{len(dw) + len(ds)} {seen}"
+                f"{fitted} E:{refined}/{len(dw) + len(ds)} {seen}"
             ),
             roll_deg=sol.roll_deg,
             method=self.method,

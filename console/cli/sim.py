@@ -96,7 +96,11 @@ def replay_arguments(p: argparse.ArgumentParser) -> None:
         "--corners",
         choices=CORNERS,
         default="edges",
-        help="edges: corners from the four fitted marker edges (default); subpix: ArUco's own",
+        help=(
+            "edges: corners from the four fitted marker edges, and from the whole pattern's fit "
+            "for a marker blurred past half a module (default); edges-only: the edges alone; "
+            "subpix: ArUco's own"
+        ),
     )
     p.add_argument(
         "--track",
