@@ -171,3 +171,25 @@ def test_the_murky_scenes_pairs_measured_through_a_long_blur():
             errors.append(np.abs(pair.offset_m - truth).max())
     assert len(errors) == 4 and max(errors) < 0.060, errors
     assert lost == 4
+
+
+def test_a_marker_seen_twice_is_never_held():
+    """Id 2 seen twice (a second plate, a reflection): neither copy is measured, and when a
+    cable then hides both from the detector neither is held where it was (which one would it
+    be?): no pair. (Before: the last copy listed was held and the pair read 1.5 m out.)"""
+    frame = render(
+        [
+            MarkerSpec(1, 0.6, facing(-0.5, 0.0)),
+            MarkerSpec(2, 0.6, facing(-0.3, 1.8)),
+            MarkerSpec(2, 0.6, facing(1.2, 1.6)),
+        ]
+    )
+    measurer = CameraMeasurer(SITE, SITE.cameras[0], CALIB)
+    first = measurer.measure(frame, 0.0, 0)
+    assert first.duplicate_ids == [2] and first.pairs == []
+    hidden = frame
+    for d in first.detections:
+        if d.marker_id == 2:
+            hidden = cable(hidden, d.corners_px, 7)
+    assert 2 not in {d.marker_id for d in detect(make_detector(SITE.dictionary), to_gray(hidden))}
+    assert measurer.measure(hidden, 0.1, 1).pairs == []

@@ -57,6 +57,7 @@ EDGES_TRACKING = TrackConfig(verify_every_frames=15)
 # corners from a fit of their whole known pattern under a fitted blur: their edge corners shift
 # by a pixel or more there.
 BLUR_FROM_MODULES = 0.5
+FIT_MATCH = 0.5  # a detected marker's fit correlates this well with its pattern, or is not taken
 # How far the pattern fit may move the detector's corners: as far as the edge fit may, or under
 # a blur of up to two modules, where ArUco's corners sit 2-4 px off on 55 px markers, 0.8 of one.
 PATTERN_MOVE_MODULES = 0.8
@@ -147,6 +148,9 @@ def pattern_corners(
         fit = fit_pattern(gray, c, template(d.marker_id), estimate[1], 2.0 * limit)
         if fit is None or np.linalg.norm(fit.corners_px - d0.corners_px, axis=1).max() > limit:
             out.append(d)
+            continue
+        if not fit.match >= FIT_MATCH or fit.levels[1] <= fit.levels[0]:
+            out.append(d)  # not like its pattern, or white under black: a start gone wrong
             continue
         out.append(Detection(d.marker_id, fit.corners_px, True, True, d.edge_width_px))
     return out
@@ -360,7 +364,11 @@ class CameraMeasurer:
                 next(by_marker) if d.marker_id in self.expected_ids else d for d in detections
             ]
             if self.corners == "edges":
+                ids = [d.marker_id for d in refined]
                 for d in refined:
+                    if ids.count(d.marker_id) > 1:  # seen twice: which is it? neither is held
+                        self._last_seen.pop(d.marker_id, None)
+                        continue
                     width = d.edge_width_px  # a box blur of that length, at the least a pixel
                     blur = np.eye(2) * max(width, 1.0) ** 2 / 12.0 if width > 0 else None
                     self._last_seen[d.marker_id] = (t_s, d.corners_px, d.corners_px, blur)

@@ -50,6 +50,7 @@ HUBER_K = 2.0  # residuals beyond this many robust sigmas are down-weighted
 # with its pairs 130-290 mm out, one 1.5 m, and the alarms those raise.
 PSF_MAX_MODULES = 1.0
 PSF_SHORT_MAX_MODULES = 0.35
+MIN_SIDE_PX = 4.0  # a quad with a side shorter than this is not a marker to fit
 MAX_SIDE_PX = 80.0  # larger markers are fitted in their patch shrunk to this
 OUTLIER_SIGMAS = 3.0  # pixels left out of the second descent
 REFIT_SHARE = 0.01  # ... which is not made when it would leave out fewer than this share
@@ -145,6 +146,7 @@ class _Model:
         self.modules = modules
         self.box = box  # (x0, y0)
         self.size = size  # (w, h)
+        self.module_px = math.inf  # a module's size here, px (fit_pattern sets it)
         x0, y0 = box
         w, h = size
         self.observed = gray[y0 : y0 + h, x0 : x0 + w].astype(np.float64)
@@ -230,7 +232,10 @@ def fit_pattern(
     guess is bounded to a module's sigma (a flat patch where a marker was guesses it endless)."""
     c0 = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
     modules = round(template.shape[0] / TEXELS) - 2 * QUIET_MODULES
-    side = float(np.linalg.norm(c0 - np.roll(c0, -1, axis=0), axis=1).mean())
+    sides = np.linalg.norm(c0 - np.roll(c0, -1, axis=0), axis=1)
+    if not np.all(np.isfinite(c0)) or sides.min() < MIN_SIDE_PX:
+        return None  # collapsed or no number: nothing to fit
+    side = float(sides.mean())
     values, vectors = np.linalg.eigh(np.asarray(psf_cov_px2, dtype=np.float64))
     values = np.clip(values, 0.05, (side / modules) ** 2)
     psf_cov_px2 = (vectors * values) @ vectors.T
@@ -247,19 +252,30 @@ def fit_pattern(
         return None
     # A marker larger than MAX_SIDE_PX is fitted in its patch shrunk to that: the cost goes with
     # the patch's area (a 300 px marker had taken 0.6 s), and a module of 10 px is plenty.
-    shrink = min(1.0, MAX_SIDE_PX / side)
     patch = gray[y0:y1, x0:x1]
-    if shrink < 1.0:
-        patch = cv2.resize(patch, None, fx=shrink, fy=shrink, interpolation=cv2.INTER_AREA)
-        psf = _psf_params(psf_cov_px2 * shrink**2 + 0.5 * np.eye(2))
-    start = (c0 - (x0, y0) + 0.5) * shrink - 0.5  # in the patch's pixels
+    size = (x1 - x0, y1 - y0)
+    shrunk = tuple(max(8, round(n * min(1.0, MAX_SIDE_PX / side))) for n in size)
+    scale = np.array([shrunk[0] / size[0], shrunk[1] / size[1]])  # each axis's, as resized
+    shrink = float(np.sqrt(scale[0] * scale[1]))
+    if shrunk != size:
+        patch = cv2.resize(patch, shrunk, interpolation=cv2.INTER_AREA)
+        psf = _psf_params(psf_cov_px2 * np.outer(scale, scale) + 0.5 * np.eye(2))
+    else:
+        scale[:], shrink = 1.0, 1.0
+    start = (c0 - (x0, y0) + 0.5) * scale - 0.5  # in the patch's pixels
     model = _Model(patch, template, modules, (0, 0), (patch.shape[1], patch.shape[0]))
-    fit = first = _descend(model, start, psf, None, None, rigid, looks, first_match)
-    if first is not None and first.converged:
-        fit = _without_outliers(model, first, rigid, looks)
+    model.module_px = side * shrink / modules
+    try:
+        fit = first = _descend(model, start, psf, None, None, rigid, looks, first_match)
+        if first is not None and first.converged:
+            fit = _without_outliers(model, first, rigid, looks)
+    except (np.linalg.LinAlgError, ValueError, ZeroDivisionError, cv2.error):
+        return None  # a degenerate quad (three corners in a line): its homography has no inverse
     if fit is None or not fit.converged:
         return None
-    corners = (fit.corners + 0.5) / shrink - 0.5 + (x0, y0)
+    corners = (fit.corners + 0.5) / scale - 0.5 + (x0, y0)
+    if not np.all(np.isfinite(corners)) or not np.all(np.isfinite(fit.psf)):
+        return None
     if np.linalg.norm(corners - c0, axis=1).max() > max_move_px:
         return None
     _kernel, cov = _psf(fit.psf)
@@ -269,7 +285,7 @@ def fit_pattern(
     lo, scale = fit.coef
     return PatternFit(
         corners,
-        cov / shrink**2,
+        cov / np.outer(scale, scale),
         (lo, lo + scale),
         fit.sigma,
         fit.pixels,
@@ -309,6 +325,16 @@ class _Descent:
     sigma: float
     pixels: int
     match: float
+
+
+def _bounded(psf: np.ndarray, model: _Model) -> np.ndarray:
+    """PSF parameters kept to a sigma of 0.2 px to 1.5 of the patch's modules either way and a
+    correlation within 0.95: a descent over a flat patch had grown it from 2 to 35 px."""
+    top = math.log((1.5 * model.module_px) ** 2)
+    out = psf.copy()
+    out[:2] = np.clip(out[:2], math.log(0.04), top)
+    out[2] = float(np.clip(out[2], -math.atanh(0.95), math.atanh(0.95)))
+    return out
 
 
 def _similarity(corners: np.ndarray) -> np.ndarray:
@@ -366,7 +392,7 @@ def _descend(
                 converged = True
                 break
             step = _solve(best[3], best[4], best[5], damping, best[7])
-            corners, psf = best[0] + step[:8].reshape(4, 2), best[1] + step[8:11]
+            corners, psf = best[0] + step[:8].reshape(4, 2), _bounded(best[1] + step[8:11], model)
             continue
         wgt = np.minimum(1.0, edge / np.maximum(a, 1e-12))
         scale = float(coef[1])
@@ -401,7 +427,7 @@ def _descend(
             break
         step = _solve(J, r, wgt, damping, basis)
         damping = max(damping / 4.0, 1e-6)
-        corners, psf = corners + step[:8].reshape(4, 2), psf + step[8:11]
+        corners, psf = corners + step[:8].reshape(4, 2), _bounded(psf + step[8:11], model)
         if float(np.abs(step[:8]).max()) < SETTLED_PX:
             converged = True
             break
