@@ -193,3 +193,27 @@ def test_a_marker_seen_twice_is_never_held():
             hidden = cable(hidden, d.corners_px, 7)
     assert 2 not in {d.marker_id for d in detect(make_detector(SITE.dictionary), to_gray(hidden))}
     assert measurer.measure(hidden, 0.1, 1).pairs == []
+
+
+def test_the_hub_does_not_read_a_held_pairs_sigma_as_a_small_marker():
+    """A held pair reports its sigma widened for the hold (HELD_COV_SCALE): the hub's marker-size
+    figures (the marker-small rule's) take the detected pairs only."""
+    from console.hub.cameras import CameraView
+    from worker.measure import HELD_COV_SCALE
+    from worker.protocol import WireMeasurement
+
+    def wire(solution: str, cov_scale: float) -> WireMeasurement:
+        cov = np.diag([1e-4, 4e-4, 1e-4]) * cov_scale
+        return WireMeasurement(
+            0.0, 0, "cam", "A1", "A", np.zeros(3), cov, 0.1, 50.0, 52.0, solution
+        )
+
+    view = CameraView()
+    view.pair_seen(wire("J:clear W:clear/0 S:clear/0 E:2/2 M:1/1+1/1", 1.0), 10.0)
+    before = view.pairs["A1"]
+    view.pair_seen(
+        wire("J:clear W:clear/0 S:clear/0 B:1 H:1 E:2/2 M:1/1+1/1", HELD_COV_SCALE), 10.1
+    )
+    assert view.pairs["A1"] == before
+    view.pair_seen(wire("J:clear W:clear/0 S:clear/0 E:2/2 M:1/1+1/1", 1.0), 10.2)
+    assert view.pairs["A1"][3] == 10.2 and view.pairs["A1"][1] == before[1]

@@ -75,6 +75,12 @@ HOLD_SCALE = 0.02
 
 
 HOLD_CONTRAST = 8.0  # grey levels, white over black, at the least
+# A pair with a held marker reports its covariance this many times over (sigma 3 times): its
+# size may be 2 % out under the cable (HOLD_SCALE), hundreds of mm of depth at 19 m, and the
+# pose's own covariance does not know it. The whole murky scene (45 s, 10 fps) had held pairs
+# 50-96 mm out at a 17 mm sigma, and the tracker took one over the detected camera (MAX 136 mm;
+# 48 with this). The hub's marker-size rule leaves held pairs out (console/hub/cameras.py).
+HELD_COV_SCALE = 9.0
 # ... and it is given up at the first look where the pixels correlate less than this with the
 # pattern where it was (gone: the fit would only wander; the held fits of the murky scene end
 # at 0.71-1.0).
@@ -431,6 +437,8 @@ class CameraMeasurer:
         fitted += f" H:{held}" if held else ""  # ... of those, held where they were
         local = marker_to_local(sol.w_t_s, pair.h_m)
         cov_local = MARKER_TO_LOCAL @ sol.cov_w @ MARKER_TO_LOCAL.T
+        if held:  # a marker found where it was, not detected: its size is the least sure
+            cov_local = cov_local * HELD_COV_SCALE
         yaw = self.camera.yaw_deg
         return PairMeasurement(
             t_s=t_s,

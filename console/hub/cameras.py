@@ -160,7 +160,11 @@ class CameraView:
     def pair_seen(self, m: WireMeasurement, now: float) -> None:
         """One pair of a measurement: its marker size, sigma and roll for the alarm rules, the
         size and sigma as medians over the last PAIR_SMOOTH_S (one frame's sigma spike is no
-        small marker; a marker that shrinks shows within half of it)."""
+        small marker; a marker that shrinks shows within half of it). A pair with a marker the
+        worker held where it was (solution `H:n`, worker.measure) says nothing of the markers'
+        size: its sigma is widened for the hold, not for a small marker."""
+        if " H:" in m.solution:
+            return
         sigma_m = math.sqrt(max(float(np.linalg.eigvalsh(m.cov_m2).max()), 0.0))
         side_px = min(m.jacket_px, m.topside_px)
         recent = self._pair_recent.setdefault(m.pair, deque(maxlen=PAIR_SMOOTH_N))
