@@ -217,3 +217,17 @@ def test_the_hub_does_not_read_a_held_pairs_sigma_as_a_small_marker():
     assert view.pairs["A1"] == before
     view.pair_seen(wire("J:clear W:clear/0 S:clear/0 E:2/2 M:1/1+1/1", 1.0), 10.2)
     assert view.pairs["A1"][3] == 10.2 and view.pairs["A1"][1] == before[1]
+
+
+def test_corners_that_are_no_numbers_give_no_fit_and_no_exception():
+    """A hostile or broken detection (NaN, collapsed, far off the frame) is no fit, never an
+    exception out of the measurer's hot path (found by fuzzing: NaN corners raised)."""
+    gray = (np.random.default_rng(3).random((200, 300)) * 255).astype(np.uint8)
+    square = np.array([[100.0, 60.0], [160.0, 60.0], [160.0, 120.0], [100.0, 120.0]])
+    nan = square.copy()
+    nan[0, 0] = np.nan
+    collapsed = np.full((4, 2), 100.0)
+    template = marker_template(DICT, 3)
+    for corners in (nan, collapsed, square + 1e6):
+        assert blur_estimate(gray, corners) is None or corners is collapsed
+        assert fit_pattern(gray, corners, template, np.eye(2), 5.0) is None

@@ -82,8 +82,10 @@ def blur_estimate(gray: np.ndarray, corners_px: np.ndarray) -> tuple[float, np.n
     """How wide the marker's edges are, px, across each pair of its sides (contrast over the
     steepest gradients across them): the wider of the two, about the blur's length along its
     worst direction (1.5-2.5 px when sharp), and a PSF covariance (2, 2) guessed from both.
-    None when the marker is off the frame or has no contrast."""
+    None when the marker is off the frame, has no contrast, or its corners are no numbers."""
     c = np.asarray(corners_px, dtype=np.float64)
+    if not np.all(np.isfinite(c)):
+        return None
     h, w = gray.shape[:2]
     x0, y0 = math.floor(c[:, 0].min()), math.floor(c[:, 1].min())
     x1, y1 = math.ceil(c[:, 0].max()) + 1, math.ceil(c[:, 1].max()) + 1
